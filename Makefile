@@ -1,0 +1,44 @@
+# frx front doors. `make install test` is what CI runs (see .ci/run).
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+SCALE ?= paper
+RUN_DIR ?= runs/wrench-$(SCALE)
+
+.PHONY: install test smoke bench reproduce wheelhouse lint video
+
+$(BIN)/frx:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[test]"
+
+install: $(BIN)/frx
+
+test: install
+	$(BIN)/python -m pytest tests
+
+smoke: install
+	$(BIN)/frx collect-demos scale=smoke run_dir=runs/smoke
+
+bench: install
+	$(BIN)/frx bench scale=$(SCALE)
+
+video: install
+	$(BIN)/frx video scale=$(SCALE) run_dir=$(RUN_DIR)
+
+# So far the pipeline has one stage; later stages are added here as they land.
+reproduce: install
+	$(BIN)/frx collect-demos scale=$(SCALE) run_dir=$(RUN_DIR)
+
+lint: install
+	$(BIN)/ruff check frx tests
+
+# Offline wheels for a GPU box with Python 3.12 and JAX but without MuJoCo/MJX/brax/hydra.
+wheelhouse:
+	$(PY) -m pip download -q --only-binary=:all: --no-deps --python-version 3.12 \
+	  --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
+	  --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d wheelhouse \
+	  mujoco==3.17.0 mujoco-mjx==3.17.0 brax hydra-core omegaconf==2.3.0 \
+	  absl-py etils glfw pyopengl trimesh tqdm ml-collections jaxopt
+	# omegaconf==2.3.0 pins antlr4 4.9.*, which PyPI has as an sdist only (pure Python).
+	$(PY) -m pip download -q --no-deps --no-binary=:all: -d wheelhouse antlr4-python3-runtime==4.9.3

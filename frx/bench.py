@@ -1,0 +1,46 @@
+"""Env throughput: control steps/s vs batch size, physics only and with both cameras."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jp
+
+from frx.sim.wrench_task import WrenchTask
+
+
+def _program(task: WrenchTask, steps: int, render: bool):
+    b = task.batched
+    zero = jp.zeros(7)
+
+    def body(carry, _):
+        state, acc = carry
+        state = b.step_batch(state, jp.broadcast_to(zero, (state.phase.shape[0], 7)))
+        if render:
+            imgs = jax.vmap(task.images)(state)
+            # Consume the pixels so XLA cannot drop the render.
+            acc = acc + jp.sum(imgs["third"][..., 0], dtype=jp.float32) + jp.sum(
+                imgs["wrist"][..., 0], dtype=jp.float32)
+        return (state, acc), None
+
+    @jax.jit
+    def run(state):
+        (state, acc), _ = jax.lax.scan(body, (state, jp.zeros(())), None, length=steps)
+        return state.data.qpos.sum() + acc
+
+    return run
+
+
+def measure(task: WrenchTask, batch: int, steps: int, render: bool) -> dict:
+    state = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+    run = _program(task, steps, render)
+    t0 = time.perf_counter()
+    compiled = run.lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(state))  # warm-up
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(state))
+    dt = time.perf_counter() - t0
+    return {"batch": batch, "render": render, "steps": steps, "compile_s": compile_s,
+            "seconds": dt, "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0])}

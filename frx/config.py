@@ -1,0 +1,49 @@
+"""Hydra composition and validation: every stage gets a checked, resolved config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig, OmegaConf
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+
+class ConfigError(ValueError):
+    """A bad config value: reported as one line, exit code 2."""
+
+
+def load(name: str, overrides: list[str]) -> DictConfig:
+    if not (CONF_DIR / f"{name}.yaml").exists():
+        known = sorted(p.stem for p in CONF_DIR.glob("*.yaml"))
+        raise ConfigError(f"unknown config '{name}'; known: {', '.join(known)}")
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        try:
+            cfg = compose(config_name=name, overrides=overrides)
+        except Exception as e:  # hydra's override errors are long; keep the first line
+            raise ConfigError(str(e).splitlines()[0]) from None
+    validate(cfg)
+    return cfg
+
+
+def _check(ok: bool, key: str, allowed: str, value) -> None:
+    if not ok:
+        raise ConfigError(f"{key}={value} is invalid: allowed {allowed}")
+
+
+def validate(cfg: DictConfig) -> None:
+    _check(cfg.phase in (1, 2, 3), "phase", "1..3", cfg.phase)
+    _check(isinstance(cfg.seed, int) and cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
+    _check(cfg.camera.height >= 16 and cfg.camera.width >= 16, "camera.height/width", ">= 16",
+           f"{cfg.camera.height}x{cfg.camera.width}")
+    _check(cfg.demos.episodes > 0, "demos.episodes", "> 0", cfg.demos.episodes)
+    _check(cfg.demos.batch > 0, "demos.batch", "> 0", cfg.demos.batch)
+    _check(cfg.task.substeps > 0, "task.substeps", "> 0", cfg.task.substeps)
+    _check(len(cfg.task.horizons) == 3 and min(cfg.task.horizons) > 0, "task.horizons",
+           "three positive integers", list(cfg.task.horizons))
+    _check(0 < cfg.task.clearance < 0.002, "task.clearance", "(0, 0.002) m", cfg.task.clearance)
+
+
+def to_yaml(cfg: DictConfig) -> str:
+    return OmegaConf.to_yaml(cfg, resolve=True)

@@ -1,0 +1,149 @@
+"""Scripted privileged expert: a memoryless state machine on ground-truth poses.
+
+Each phase's action is a pure function of the env state (object poses, the actual grasp,
+known geometry), so it is batched and jit-able like the env itself. The strategy is fixed,
+without recovery behaviours, so its terminal states are narrow, as the paper's expert's are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jp
+from brax import math as bmath
+
+from frx.sim import robot
+from frx.sim.wrench_task import GRASP, INSERT, EnvState, WrenchTask
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    pos_gain: float = 1.0  # fraction of the remaining error commanded per step
+    rot_gain: float = 1.0
+    max_speed: float = 0.012  # m per control step
+    fine_speed: float = 0.004  # m per step when close to contact
+    pregrasp_height: float = 0.05
+    lift_height: float = 0.07
+    hover: float = 0.02  # jaw bottom above the nut top before descending
+    rotate_rate: float = 0.035  # rad of nut rotation commanded per step
+    press: float = 0.0  # extra downward target during ROTATE (m); 0 holds the height
+    # Perturbations used by the coupling study: the insertion controller can be told to
+    # assume the nominal grasp, and the insertion can stop at a chosen engagement depth.
+    nominal_grasp: bool = False
+    insert_depth: float = 1.0  # target jaw/nut overlap as a fraction of the jaw height
+
+
+def _pose_action(tcp_pos, tcp_quat, goal_pos, goal_quat, grip, speed, cfg: ExpertConfig):
+    dp = goal_pos - tcp_pos
+    n = jp.linalg.norm(dp)
+    dp = dp * jp.minimum(1.0, speed / jp.maximum(n, 1e-9)) * cfg.pos_gain
+    dq = bmath.quat_mul(goal_quat, bmath.quat_inv(tcp_quat))
+    dq = dq * jp.sign(dq[0] + 1e-12)
+    angle = 2.0 * jp.arccos(jp.clip(dq[0], -1.0, 1.0))
+    axis = dq[1:] / jp.maximum(jp.linalg.norm(dq[1:]), 1e-9)
+    rot = axis * jp.minimum(angle, robot.ROT_SCALE) * cfg.rot_gain
+    return jp.concatenate([dp / robot.POS_SCALE, rot / robot.ROT_SCALE, jp.atleast_1d(grip)])
+
+
+def _yaw_quat(yaw):
+    return robot.axis_angle_quat(jp.array([0.0, 0.0, 1.0]) * yaw)
+
+
+def _yaw_of(quat):
+    x = bmath.rotate(jp.array([1.0, 0.0, 0.0]), quat)
+    return jp.arctan2(x[1], x[0])
+
+
+def _wrap(a, period):
+    return jp.mod(a + period / 2.0, period) - period / 2.0
+
+
+class Expert:
+    def __init__(self, task: WrenchTask, config: ExpertConfig | None = None):
+        self.task = task
+        self.config = config or ExpertConfig()
+
+    def act(self, state: EnvState) -> jax.Array:
+        """7-D action for one env in whatever phase it is in."""
+        return jax.lax.switch(jp.clip(state.phase, 0, 2),
+                              [self._grasp, self._insert, self._rotate], state)
+
+    # -------------------------------------------------------------- GRASP
+    def _grasp(self, state: EnvState) -> jax.Array:
+        task, cfg = self.task, self.config
+        tcp_pos, tcp_quat = task.tcp_pose(state)
+        wpos, wquat = task.wrench_pose(state.data)
+        grasp_pos = wpos + bmath.rotate(jp.asarray(task.handle_pos), wquat)
+        # Fingers close across the handle's width: the hand's y axis along the wrench's y.
+        goal_quat = _yaw_quat(_yaw_of(wquat))
+        above = grasp_pos + jp.array([0.0, 0.0, cfg.pregrasp_height])
+        fl, fr = task.idx.finger_qpos
+        opening = state.data.qpos[fl] + state.data.qpos[fr]
+        width = 2.0 * task.handle_half[1]
+        holding = opening < width + 0.002
+        xy_err = jp.linalg.norm(tcp_pos[:2] - grasp_pos[:2])
+        yaw_err = jp.abs(_wrap(_yaw_of(tcp_quat) - _yaw_of(wquat), 2 * jp.pi))
+        aligned = (xy_err < 0.003) & (yaw_err < 0.05)
+        at_grasp = aligned & (jp.abs(tcp_pos[2] - grasp_pos[2]) < 0.003)
+        lift = grasp_pos.at[2].set(grasp_pos[2] + cfg.lift_height)
+        goal = jp.where(holding, lift, jp.where(aligned, grasp_pos, above))
+        speed = jp.where(aligned & ~holding, cfg.fine_speed, cfg.max_speed)
+        grip = jp.where(holding | at_grasp, 1.0, -1.0)
+        goal_quat = jp.where(holding, tcp_quat, goal_quat)
+        return _pose_action(tcp_pos, tcp_quat, goal, goal_quat, grip, speed, cfg)
+
+    # -------------------------------------------------------------- INSERT
+    def nominal_hand_from_wrench(self) -> tuple[jax.Array, jax.Array]:
+        """Where the wrench sits in the hand for the expert's own grasp (handle centred, level)."""
+        return -jp.asarray(self.task.handle_pos), jp.array([1.0, 0.0, 0.0, 0.0])
+
+    def _insert(self, state: EnvState) -> jax.Array:
+        task, cfg = self.task, self.config
+        tcp_pos, tcp_quat = task.tcp_pose(state)
+        wpos, wquat = task.wrench_pose(state.data)
+        # Wrench pose in the hand frame: actual (privileged) or the nominal assumption.
+        rel_pos = bmath.inv_rotate(wpos - tcp_pos, tcp_quat)
+        rel_quat = bmath.quat_mul(bmath.quat_inv(tcp_quat), wquat)
+        if cfg.nominal_grasp:
+            rel_pos, rel_quat = self.nominal_hand_from_wrench()
+        bolt = state.data.mocap_pos[task.idx.bolt_mocap]
+        nut_yaw = state.data.qpos[task.idx.nut_qpos]
+        wyaw = _yaw_of(bmath.quat_mul(tcp_quat, rel_quat))
+        goal_wyaw = wyaw - _wrap(wyaw - nut_yaw, jp.pi / 3.0)
+        nut_bottom = bolt[2] + task.nut_base_z
+        nut_top = nut_bottom + task.config.nut_height
+        jh = task.config.jaw_height
+        seat_z = nut_top - cfg.insert_depth * jh + jh / 2.0 + 0.0005
+        hover_z = nut_top + cfg.hover + jh / 2.0
+        # Hand goal such that the (believed) slot pose equals the goal slot pose.
+        goal_wquat = _yaw_quat(goal_wyaw)
+        goal_hquat = bmath.quat_mul(goal_wquat, bmath.quat_inv(rel_quat))
+
+        def hand_goal(slot_z):
+            slot = jp.array([bolt[0], bolt[1], slot_z])
+            return slot - bmath.rotate(rel_pos, goal_hquat)
+
+        believed_slot = tcp_pos + bmath.rotate(rel_pos, tcp_quat)
+        xy_err = jp.linalg.norm(believed_slot[:2] - bolt[:2])
+        yaw_err = jp.abs(_wrap(wyaw - goal_wyaw, 2 * jp.pi))
+        aligned = (xy_err < 0.0008) & (yaw_err < 0.02)
+        low = believed_slot[2] < hover_z - 0.003
+        goal = jp.where(aligned, hand_goal(seat_z), hand_goal(hover_z))
+        # Keep hovering height until aligned; never drag sideways while the jaws are low.
+        goal = jp.where(~aligned & low, hand_goal(believed_slot[2] + 0.004), goal)
+        speed = jp.where(low | aligned, cfg.fine_speed, cfg.max_speed)
+        return _pose_action(tcp_pos, tcp_quat, goal, goal_hquat, 1.0, speed, cfg)
+
+    # -------------------------------------------------------------- ROTATE
+    def _rotate(self, state: EnvState) -> jax.Array:
+        task, cfg = self.task, self.config
+        tcp_pos, tcp_quat = task.tcp_pose(state)
+        bolt = state.data.mocap_pos[task.idx.bolt_mocap]
+        # Swing the hand counter-clockwise about the bolt axis, keeping its height.
+        dq = _yaw_quat(cfg.rotate_rate)
+        arm = tcp_pos - bolt
+        goal = bolt + bmath.rotate(arm, dq)
+        goal = goal.at[2].set(tcp_pos[2] - cfg.press)
+        goal_quat = bmath.quat_mul(dq, tcp_quat)
+        return _pose_action(tcp_pos, tcp_quat, goal, goal_quat, 1.0, cfg.max_speed, cfg)

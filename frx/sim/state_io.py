@@ -1,0 +1,63 @@
+"""Save and restore batches of env states (start banks, terminal banks) as .npz files.
+
+Only the integration state is stored (qpos, qvel, act, ctrl, mocap, time, warm start and the
+task fields); `restore` recomputes everything else with one jitted `mjx.forward`, so a bank is
+a few hundred bytes per env instead of a full mjx.Data.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jp
+import numpy as np
+from mujoco import mjx
+
+from frx.sim.wrench_task import EnvState, WrenchTask
+
+_DATA_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time", "qacc_warmstart")
+
+
+def to_arrays(state: EnvState) -> dict[str, np.ndarray]:
+    out = {f"data.{k}": np.asarray(getattr(state.data, k)) for k in _DATA_FIELDS}
+    for field in state.__dataclass_fields__:
+        if field != "data":
+            out[field] = np.asarray(getattr(state, field))
+    return out
+
+
+def save_arrays(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """Atomic write: a reader never sees a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def save(path: str | Path, state: EnvState) -> None:
+    save_arrays(path, to_arrays(state))
+
+
+def load(path: str | Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def restore(task: WrenchTask, arrays: dict[str, np.ndarray]) -> EnvState:
+    """Rebuild a batched EnvState from saved arrays (leading axis = env)."""
+    n = arrays["variant"].shape[0]
+    template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
+    data = template.data.replace(**{k: jp.asarray(arrays[f"data.{k}"]) for k in _DATA_FIELDS})
+    fields = {f: jp.asarray(arrays[f]) for f in template.__dataclass_fields__ if f != "data"}
+    state = template.replace(data=data, **fields)
+    return state.replace(data=_forward(task, state))
+
+
+def _forward(task: WrenchTask, state: EnvState) -> mjx.Data:
+    fwd = jax.jit(jax.vmap(lambda v, d: mjx.forward(task.model_for(v), d)))
+    return fwd(state.variant, state.data)

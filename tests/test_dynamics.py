@@ -1,0 +1,66 @@
+"""MJX step vs MuJoCo's C engine, determinism, and NaN recovery."""
+
+import jax
+import jax.numpy as jp
+import mujoco
+import numpy as np
+
+from frx.sim.expert import Expert
+
+
+def _expert_steps(task, n_envs, steps, seed):
+    expert = Expert(task)
+    b = task.batched
+
+    def body(s, _):
+        s2 = b.step_batch(s, jax.vmap(expert.act)(s))
+        return s2, (s2.data.qpos, s2.data.ctrl)
+
+    run = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps))
+    s0 = b.reset(jax.random.split(jax.random.PRNGKey(seed), n_envs))
+    return s0, run(s0)
+
+
+def test_mjx_matches_c_engine_over_100_expert_steps(task):
+    s0, (_, (qpos, ctrl)) = _expert_steps(task, 1, 100, seed=4)
+    m = task.mj_model
+    v = int(s0.variant[0])
+    m.geom_size[:] = task.variant_geom_size[v]
+    m.geom_pos[:] = task.variant_geom_pos[v]
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(s0.data.qpos[0])
+    d.mocap_pos[:] = np.asarray(s0.data.mocap_pos[0])
+    d.mocap_quat[:] = np.asarray(s0.data.mocap_quat[0])
+    mujoco.mj_forward(m, d)
+    h = task.idx.hand_qpos
+    w = task.idx.wrench_qpos
+    errs_hand, errs_wrench = [], []
+    for t in range(100):
+        d.ctrl[:] = np.asarray(ctrl[t, 0])
+        for _ in range(task.config.substeps):
+            mujoco.mj_step(m, d)
+        errs_hand.append(np.abs(d.qpos[h:h + 3] - np.asarray(qpos[t, 0, h:h + 3])).max())
+        errs_wrench.append(np.abs(d.qpos[w:w + 3] - np.asarray(qpos[t, 0, w:w + 3])).max())
+    # Tolerance: 1 mm on the hand and the wrench (float32 MJX vs float64 C, contact-rich).
+    assert max(errs_hand) < 1e-3, max(errs_hand)
+    assert max(errs_wrench) < 1e-3, max(errs_wrench)
+
+
+def test_same_seed_same_trajectory(task):
+    _, (_, (q1, _)) = _expert_steps(task, 2, 10, seed=7)
+    _, (_, (q2, _)) = _expert_steps(task, 2, 10, seed=7)
+    np.testing.assert_array_equal(np.asarray(q1), np.asarray(q2))
+
+
+def test_nan_env_is_reset_and_counted_others_untouched(task):
+    b = task.batched
+    s = b.reset(jax.random.split(jax.random.PRNGKey(2), 3))
+    a = jp.zeros((3, 7)).at[:, 2].set(-0.3)
+    clean = b.step(s, a)
+    poisoned = s.replace(data=s.data.replace(qvel=s.data.qvel.at[1, 0].set(jp.nan)))
+    out = b.step(poisoned, a)
+    assert np.all(np.isfinite(np.asarray(out.data.qpos)))
+    assert np.asarray(out.nan_resets).tolist() == [0, 1, 0]
+    assert bool(out.done[1]) and not bool(out.success[1])
+    for i in (0, 2):
+        np.testing.assert_array_equal(np.asarray(out.data.qpos[i]), np.asarray(clean.data.qpos[i]))
