@@ -99,11 +99,13 @@
                   <joint name="finger_l" class="finger" axis="0 1 0"/>
                   <inertial pos="0 0 0.02" mass="0.03" diaginertia="1e-5 1e-5 1e-5"/>
                   <geom name="finger_l" type="box" pos="0 0 0.02" size="0.009 0.004 0.025" rgba="0.85 0.3 0.2 1"/>
+                  <geom name="tooth_l" type="box" pos="0 -0.0035 -0.0055" size="0.009 0.0035 0.0015" rgba="0.85 0.3 0.2 1"/>
                 </body>
                 <body name="finger_r" pos="0 -0.004 0" gravcomp="1">
                   <joint name="finger_r" class="finger" axis="0 -1 0"/>
                   <inertial pos="0 0 0.02" mass="0.03" diaginertia="1e-5 1e-5 1e-5"/>
                   <geom name="finger_r" type="box" pos="0 0 0.02" size="0.009 0.004 0.025" rgba="0.85 0.3 0.2 1"/>
+                  <geom name="tooth_r" type="box" pos="0 0.0035 -0.0055" size="0.009 0.0035 0.0015" rgba="0.85 0.3 0.2 1"/>
                 </body>
               </body>
             </body>
@@ -116,6 +118,8 @@
   <contact>
     <pair geom1="finger_l" geom2="handle" condim="4" friction="1.2 1.2 0.01 0.0001 0.0001"/>
     <pair geom1="finger_r" geom2="handle" condim="4" friction="1.2 1.2 0.01 0.0001 0.0001"/>
+    <pair geom1="tooth_l" geom2="handle"/>
+    <pair geom1="tooth_r" geom2="handle"/>
     <pair geom1="handle" geom2="cradle_a"/>
     <pair geom1="handle" geom2="cradle_b"/>
     <pair geom1="handle" geom2="table"/>

@@ -14,7 +14,7 @@ import jax.numpy as jp
 from brax import math as bmath
 
 from frx.sim import robot
-from frx.sim.wrench_task import GRASP, INSERT, EnvState, WrenchTask
+from frx.sim.wrench_task import EnvState, WrenchTask
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,17 +80,27 @@ class Expert:
         above = grasp_pos + jp.array([0.0, 0.0, cfg.pregrasp_height])
         fl, fr = task.idx.finger_qpos
         opening = state.data.qpos[fl] + state.data.qpos[fr]
+        finger_speed = jp.abs(state.data.qvel[task.idx.finger_dof[0]]) + jp.abs(
+            state.data.qvel[task.idx.finger_dof[1]])
         width = 2.0 * task.handle_half[1]
-        holding = opening < width + 0.002
+        on_handle = (opening > width - 0.002) & (opening < width + 0.002)
+        holding = on_handle & (finger_speed < 0.01)
         xy_err = jp.linalg.norm(tcp_pos[:2] - grasp_pos[:2])
         yaw_err = jp.abs(_wrap(_yaw_of(tcp_quat) - _yaw_of(wquat), 2 * jp.pi))
-        aligned = (xy_err < 0.003) & (yaw_err < 0.05)
-        at_grasp = aligned & (jp.abs(tcp_pos[2] - grasp_pos[2]) < 0.003)
+        z_err = jp.abs(tcp_pos[2] - grasp_pos[2])
+        aligned = (xy_err < 0.002) & (yaw_err < 0.03)
+        # The finger teeth pass under the handle only from the right height.
+        at_grasp = aligned & (z_err < 0.0007)
+        closing = aligned & (z_err < 0.002) & (opening > width - 0.002) & (opening < 0.055)
+        lifted = tcp_pos[2] > grasp_pos[2] + 0.004
         lift = grasp_pos.at[2].set(grasp_pos[2] + cfg.lift_height)
-        goal = jp.where(holding, lift, jp.where(aligned, grasp_pos, above))
-        speed = jp.where(aligned & ~holding, cfg.fine_speed, cfg.max_speed)
-        grip = jp.where(holding | at_grasp, 1.0, -1.0)
-        goal_quat = jp.where(holding, tcp_quat, goal_quat)
+        # Keep lifting once the handle is off the cradles, even while the fingers settle.
+        carrying = on_handle & lifted
+        goal = jp.where(holding | carrying, lift,
+                        jp.where(closing | at_grasp, grasp_pos, jp.where(aligned, grasp_pos, above)))
+        speed = jp.where(aligned & ~(holding | carrying), cfg.fine_speed, cfg.max_speed)
+        grip = jp.where(holding | carrying | at_grasp | closing, 1.0, -1.0)
+        goal_quat = jp.where(holding | carrying, tcp_quat, goal_quat)
         return _pose_action(tcp_pos, tcp_quat, goal, goal_quat, grip, speed, cfg)
 
     # -------------------------------------------------------------- INSERT

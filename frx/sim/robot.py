@@ -17,8 +17,7 @@ ROT_SCALE = 0.1  # rad per control step at |action| = 1
 MAX_LEAD = 0.03  # the target never runs further than this ahead of the TCP (anti-windup)
 WORKSPACE_LO = jp.array([-0.35, -0.35, 0.0])
 WORKSPACE_HI = jp.array([0.35, 0.35, 0.35])
-FINGER_OPEN = 0.025  # per-finger opening at gripper = -1
-FINGER_SQUEEZE = -0.008  # servo target at gripper = +1: beyond closed, so it squeezes
+FINGER_FORCE = 12.0  # N per finger at |gripper| = 1; the fingers are force-controlled
 
 
 def axis_angle_quat(v: jax.Array) -> jax.Array:
@@ -58,10 +57,10 @@ def hand_quat(q_rot: jax.Array) -> jax.Array:
 
 def joint_targets(target_pos: jax.Array, target_quat: jax.Array, q_rot: jax.Array,
                   gripper: jax.Array) -> jax.Array:
-    """Servo set-points for the 8 actuators: x, y, z, yaw, pitch, roll, finger_l, finger_r."""
+    """Controls for the 8 actuators: x, y, z, yaw, pitch, roll servo set-points; finger forces."""
     ypr = quat_to_zyx(target_quat)
     # Unwrap yaw next to the current joint angle so a target across +-pi never spins the hand.
     yaw = q_rot[0] + jp.mod(ypr[0] - q_rot[0] + jp.pi, 2 * jp.pi) - jp.pi
-    g = jp.clip(gripper, -1.0, 1.0)
-    finger = FINGER_OPEN + (g + 1.0) / 2.0 * (FINGER_SQUEEZE - FINGER_OPEN)
+    # Force control: a constant squeeze (no servo overshoot against the handle); open at -1.
+    finger = FINGER_FORCE * jp.clip(gripper, -1.0, 1.0)
     return jp.concatenate([target_pos, jp.stack([yaw, ypr[1], ypr[2]]), jp.stack([finger, finger])])

@@ -68,6 +68,7 @@ class Indices(NamedTuple):
     nut_qpos: int
     hand_qpos: int
     finger_qpos: tuple[int, int]
+    finger_dof: tuple[int, int]
     nut_geoms: tuple[int, int, int]
     jaw_geoms: tuple[int, int, int]  # left, right, back
     bolt_post: int
@@ -113,7 +114,6 @@ class WrenchTask:
     def __init__(self, config: TaskConfig | None = None, camera: CameraConfig | None = None):
         self.config = config or TaskConfig()
         self.camera_config = camera or CameraConfig()
-        cfg = self.config
         self.mj_model = mujoco.MjModel.from_xml_path(str(ASSET))
         m = self.mj_model
         name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
@@ -129,6 +129,7 @@ class WrenchTask:
             hand_qpos=int(m.jnt_qposadr[name(J, "hand_x")]),
             finger_qpos=(int(m.jnt_qposadr[name(J, "finger_l")]),
                          int(m.jnt_qposadr[name(J, "finger_r")])),
+            finger_dof=(int(m.jnt_dofadr[name(J, "finger_l")]), int(m.jnt_dofadr[name(J, "finger_r")])),
             nut_geoms=tuple(name(G, f"nut_{i}") for i in range(3)),
             jaw_geoms=(name(G, "jaw_l"), name(G, "jaw_r"), name(G, "jaw_back")),
             bolt_post=name(G, "bolt_post"),
@@ -368,7 +369,7 @@ class WrenchTask:
         return {"third": third, "wrist": wrist}
 
     @cached_property
-    def batched(self) -> "BatchedTask":
+    def batched(self) -> BatchedTask:
         return BatchedTask(self)
 
 
