@@ -50,7 +50,9 @@
       <geom name="lip_b" type="box" pos="-0.045 -0.0105 0.0335" size="0.008 0.0035 0.0035" rgba="0.25 0.3 0.6 1"/>
     </body>
 
-    <body name="bolt" mocap="true" pos="0 0.1 0">
+    <!-- The bolt is a plain static body whose position is a per-env model field: MJX does not
+         carry mocap poses down to child bodies such as the nut. -->
+    <body name="bolt" pos="0 0.1 0">
       <geom name="bolt_post" type="box" pos="0 0 0.015" size="0.006 0.006 0.015" rgba="0.4 0.4 0.42 1"/>
       <geom name="bolt_stub" type="box" pos="0 0 0.044" size="0.004 0.004 0.004" rgba="0.4 0.4 0.42 1"/>
       <body name="nut" pos="0 0 0.03">

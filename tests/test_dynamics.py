@@ -1,5 +1,7 @@
 """MJX step vs MuJoCo's C engine, determinism, and NaN recovery."""
 
+import functools
+
 import jax
 import jax.numpy as jp
 import mujoco
@@ -7,8 +9,12 @@ import numpy as np
 
 from frx.sim.expert import Expert
 
+STEPS, ENVS = 100, 2
 
-def _expert_steps(task, n_envs, steps, seed):
+
+@functools.cache
+def _program(task):
+    """One compiled expert rollout shared by the tests (an MJX compile costs ~40 s on a CPU)."""
     expert = Expert(task)
     b = task.batched
 
@@ -16,26 +22,21 @@ def _expert_steps(task, n_envs, steps, seed):
         s2 = b.step_batch(s, jax.vmap(expert.act)(s))
         return s2, (s2.data.qpos, s2.data.ctrl)
 
-    run = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps))
-    s0 = b.reset(jax.random.split(jax.random.PRNGKey(seed), n_envs))
-    return s0, run(s0)
+    return jax.jit(lambda s: jax.lax.scan(body, s, None, length=STEPS))
+
+
+def _rollout(task, seed):
+    s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(seed), ENVS))
+    return s0, _program(task)(s0)
 
 
 def test_mjx_matches_c_engine_over_100_expert_steps(task):
-    s0, (_, (qpos, ctrl)) = _expert_steps(task, 1, 100, seed=4)
-    m = task.mj_model
-    v = int(s0.variant[0])
-    m.geom_size[:] = task.variant_geom_size[v]
-    m.geom_pos[:] = task.variant_geom_pos[v]
-    d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(s0.data.qpos[0])
-    d.mocap_pos[:] = np.asarray(s0.data.mocap_pos[0])
-    d.mocap_quat[:] = np.asarray(s0.data.mocap_quat[0])
-    mujoco.mj_forward(m, d)
-    h = task.idx.hand_qpos
-    w = task.idx.wrench_qpos
+    s0, (_, (qpos, ctrl)) = _rollout(task, seed=4)
+    first = jax.tree.map(lambda x: x[0], s0)
+    m, d = task.to_mujoco(first)
+    h, w = task.idx.hand_qpos, task.idx.wrench_qpos
     errs_hand, errs_wrench = [], []
-    for t in range(100):
+    for t in range(STEPS):
         d.ctrl[:] = np.asarray(ctrl[t, 0])
         for _ in range(task.config.substeps):
             mujoco.mj_step(m, d)
@@ -47,9 +48,11 @@ def test_mjx_matches_c_engine_over_100_expert_steps(task):
 
 
 def test_same_seed_same_trajectory(task):
-    _, (_, (q1, _)) = _expert_steps(task, 2, 10, seed=7)
-    _, (_, (q2, _)) = _expert_steps(task, 2, 10, seed=7)
+    _, (_, (q1, _)) = _rollout(task, seed=7)
+    _, (_, (q2, _)) = _rollout(task, seed=7)
+    _, (_, (q3, _)) = _rollout(task, seed=8)
     np.testing.assert_array_equal(np.asarray(q1), np.asarray(q2))
+    assert np.abs(np.asarray(q1) - np.asarray(q3)).max() > 1e-3
 
 
 def test_nan_env_is_reset_and_counted_others_untouched(task):

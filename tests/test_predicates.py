@@ -18,7 +18,7 @@ def base(task):
 @pytest.fixture(scope="module")
 def check(task):
     def f(state):
-        data = mjx.forward(task.model_for(state.variant), state.data)
+        data = mjx.forward(task.model_of(state), state.data)
         s = state.replace(data=data)
         return task.flags(s), task.insertion_geometry(s)
     return jax.jit(f)
@@ -66,7 +66,7 @@ def test_grasped_true_and_false(task, base, check):
 
 
 def _at_nut(task, state, depth, dx=0.0, dyaw=0.0, tilt=0.0):
-    bolt = np.asarray(state.data.mocap_pos[task.idx.bolt_mocap])
+    bolt = np.asarray(state.bolt_pos)
     nut_top = bolt[2] + task.nut_base_z + task.config.nut_height
     z = nut_top - depth * task.config.jaw_height + task.config.jaw_height / 2.0
     nut_angle = 0.3

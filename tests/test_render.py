@@ -10,14 +10,7 @@ import pytest
 @pytest.fixture(scope="module")
 def scene(task):
     state = jax.jit(task.reset)(jax.random.PRNGKey(3))
-    m = task.mj_model
-    m.geom_size[:] = task.variant_geom_size[int(state.variant)]
-    m.geom_pos[:] = task.variant_geom_pos[int(state.variant)]
-    d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(state.data.qpos)
-    d.mocap_pos[:] = np.asarray(state.data.mocap_pos)
-    d.mocap_quat[:] = np.asarray(state.data.mocap_quat)
-    mujoco.mj_forward(m, d)
+    m, d = task.to_mujoco(state)
     return state, m, d
 
 

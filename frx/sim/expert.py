@@ -83,8 +83,9 @@ class Expert:
         finger_speed = jp.abs(state.data.qvel[task.idx.finger_dof[0]]) + jp.abs(
             state.data.qvel[task.idx.finger_dof[1]])
         width = 2.0 * task.handle_half[1]
-        on_handle = (opening > width - 0.002) & (opening < width + 0.002)
-        holding = on_handle & (finger_speed < 0.01)
+        # Soft contacts let the squeezed pads sink up to ~2 mm each into the handle.
+        on_handle = (opening > width - 0.005) & (opening < width + 0.002)
+        holding = on_handle & (finger_speed < 0.05)
         xy_err = jp.linalg.norm(tcp_pos[:2] - grasp_pos[:2])
         yaw_err = jp.abs(_wrap(_yaw_of(tcp_quat) - _yaw_of(wquat), 2 * jp.pi))
         z_err = jp.abs(tcp_pos[2] - grasp_pos[2])
@@ -117,7 +118,7 @@ class Expert:
         rel_quat = bmath.quat_mul(bmath.quat_inv(tcp_quat), wquat)
         if cfg.nominal_grasp:
             rel_pos, rel_quat = self.nominal_hand_from_wrench()
-        bolt = state.data.mocap_pos[task.idx.bolt_mocap]
+        bolt = state.bolt_pos
         nut_yaw = state.data.qpos[task.idx.nut_qpos]
         wyaw = _yaw_of(bmath.quat_mul(tcp_quat, rel_quat))
         goal_wyaw = wyaw - _wrap(wyaw - nut_yaw, jp.pi / 3.0)
@@ -149,7 +150,7 @@ class Expert:
     def _rotate(self, state: EnvState) -> jax.Array:
         task, cfg = self.task, self.config
         tcp_pos, tcp_quat = task.tcp_pose(state)
-        bolt = state.data.mocap_pos[task.idx.bolt_mocap]
+        bolt = state.bolt_pos
         # Swing the hand counter-clockwise about the bolt axis, keeping its height.
         dq = _yaw_quat(cfg.rotate_rate)
         arm = tcp_pos - bolt

@@ -59,5 +59,5 @@ def restore(task: WrenchTask, arrays: dict[str, np.ndarray]) -> EnvState:
 
 
 def _forward(task: WrenchTask, state: EnvState) -> mjx.Data:
-    fwd = jax.jit(jax.vmap(lambda v, d: mjx.forward(task.model_for(v), d)))
-    return fwd(state.variant, state.data)
+    fwd = jax.jit(jax.vmap(lambda s: mjx.forward(task.model_of(s), s.data)))
+    return fwd(state)

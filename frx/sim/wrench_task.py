@@ -63,7 +63,7 @@ class Indices(NamedTuple):
     wrench_body: int
     nut_body: int
     holder_mocap: int
-    bolt_mocap: int
+    bolt_body: int
     wrench_qpos: int
     nut_qpos: int
     hand_qpos: int
@@ -83,6 +83,7 @@ class EnvState:
 
     data: mjx.Data
     variant: jax.Array  # int32 in [0, n_variants)
+    bolt_pos: jax.Array  # (3,) bolt base position (a per-env model field, see model_for)
     phase: jax.Array  # int32: GRASP/INSERT/ROTATE
     phase_step: jax.Array  # control steps spent in the current phase
     final_phase: jax.Array  # episode succeeds when this phase is completed
@@ -123,7 +124,7 @@ class WrenchTask:
             wrench_body=name(B, "wrench"),
             nut_body=name(B, "nut"),
             holder_mocap=int(m.body_mocapid[name(B, "holder")]),
-            bolt_mocap=int(m.body_mocapid[name(B, "bolt")]),
+            bolt_body=name(B, "bolt"),
             wrench_qpos=int(m.jnt_qposadr[name(J, "wrench_free")]),
             nut_qpos=int(m.jnt_qposadr[name(J, "nut_hinge")]),
             hand_qpos=int(m.jnt_qposadr[name(J, "hand_x")]),
@@ -175,12 +176,29 @@ class WrenchTask:
             poses.append(pos)
         return np.stack(sizes), np.stack(poses)
 
-    def model_for(self, variant: jax.Array) -> mjx.Model:
-        """The MJX model with one variant's geometry (traced; vmap over `variant`)."""
+    def model_for(self, variant: jax.Array, bolt_pos: jax.Array) -> mjx.Model:
+        """The MJX model of one env: its variant's geometry and its bolt position (vmap-able)."""
         return self.mjx_model.replace(
             geom_size=jp.asarray(self.variant_geom_size)[variant],
             geom_pos=jp.asarray(self.variant_geom_pos)[variant],
+            body_pos=jp.asarray(self.mj_model.body_pos).at[self.idx.bolt_body].set(bolt_pos),
         )
+
+    def model_of(self, state: EnvState) -> mjx.Model:
+        return self.model_for(state.variant, state.bolt_pos)
+
+    def to_mujoco(self, state: EnvState) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        """The same single env in MuJoCo's C engine (the reference in tests and for debugging)."""
+        m = mujoco.MjModel.from_xml_path(str(ASSET))
+        v = int(state.variant)
+        m.geom_size[:] = self.variant_geom_size[v]
+        m.geom_pos[:] = self.variant_geom_pos[v]
+        m.body_pos[self.idx.bolt_body] = np.asarray(state.bolt_pos)
+        d = mujoco.MjData(m)
+        for f in ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat"):
+            getattr(d, f)[:] = np.asarray(getattr(state.data, f))
+        mujoco.mj_forward(m, d)
+        return m, d
 
     def across_flats(self, variant: jax.Array) -> jax.Array:
         return jp.asarray(self.config.across_flats, dtype=jp.float32)[variant]
@@ -201,8 +219,9 @@ class WrenchTask:
         nut_angle = jax.random.uniform(k_n, (), minval=0.0, maxval=jp.pi / 3.0)
 
         holder_quat = bmath.euler_to_quat(jp.array([0.0, 0.0, jp.rad2deg(hyaw)]))
-        mocap_pos = jp.zeros((2, 3)).at[idx.holder_mocap, :2].set(hxy).at[idx.bolt_mocap, :2].set(bxy)
-        mocap_quat = (jp.zeros((2, 4)).at[:, 0].set(1.0).at[idx.holder_mocap].set(holder_quat))
+        mocap_pos = jp.zeros((1, 3)).at[idx.holder_mocap, :2].set(hxy)
+        mocap_quat = jp.zeros((1, 4)).at[idx.holder_mocap].set(holder_quat)
+        bolt_pos = jp.concatenate([bxy, jp.zeros(1)])
 
         # The wrench rests on the cradles: handle centre over the holder origin.
         wrench_pos = (jp.concatenate([hxy, jp.zeros(1)])
@@ -220,13 +239,13 @@ class WrenchTask:
         target_pos = jp.asarray(cfg.hand_start, jp.float32)
         target_quat = jp.array([1.0, 0.0, 0.0, 0.0])
         ctrl = robot.joint_targets(target_pos, target_quat, qpos[h + 3:h + 6], -1.0)
-        model = self.model_for(variant)
+        model = self.model_for(variant, bolt_pos)
         data = mjx.make_data(model).replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
                                             ctrl=ctrl)
         data = mjx.forward(model, data)
         zero_i = jp.zeros((), jp.int32)
         return EnvState(
-            data=data, variant=variant, phase=zero_i, phase_step=zero_i,
+            data=data, variant=variant, bolt_pos=bolt_pos, phase=zero_i, phase_step=zero_i,
             final_phase=jp.asarray(ROTATE, jp.int32), target_pos=target_pos,
             target_quat=target_quat, gripper=jp.asarray(-1.0), nut_angle0=nut_angle,
             done=jp.asarray(False), success=jp.asarray(False), nan_resets=zero_i, key=k_next,
@@ -236,7 +255,7 @@ class WrenchTask:
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """One 20 Hz control step: 7-D OSC delta -> servo targets -> `substeps` physics steps."""
         cfg = self.config
-        model = self.model_for(state.variant)
+        model = self.model_of(state)
         data = state.data
         h = self.idx.hand_qpos
         tcp_pos = data.qpos[h:h + 3]
@@ -305,7 +324,8 @@ class WrenchTask:
         between = (jp.abs(tcp_w[0]) < hx - 0.009) & (jp.abs(tcp_w[1]) < 0.004) & (jp.abs(tcp_w[2]) < 0.008)
         fl, fr = self.idx.finger_qpos
         opening = data.qpos[fl] + data.qpos[fr]
-        closed_on = (opening > 2 * hy - 0.001) & (opening < 2 * hy + 0.002)
+        # Soft contacts: squeezed pads sink up to ~2 mm each into the handle.
+        closed_on = (opening > 2 * hy - 0.005) & (opening < 2 * hy + 0.002)
         handle_bottom = wpos[2] - hz - 0.003  # conservative: a tilted handle dips lower
         lifted = handle_bottom > self.holder_top + self.config.grasp_lift
         return between & closed_on & lifted
@@ -314,7 +334,7 @@ class WrenchTask:
         """Slot-vs-nut errors: axis offset (m), tilt (rad), flat misalignment (rad), depth (frac)."""
         cfg, data = self.config, state.data
         wpos, wquat = self.wrench_pose(data)
-        bolt = data.mocap_pos[self.idx.bolt_mocap]
+        bolt = state.bolt_pos
         offset = jp.linalg.norm(wpos[:2] - bolt[:2])
         up = bmath.rotate(jp.array([0.0, 0.0, 1.0]), wquat)
         tilt = jp.arccos(jp.clip(up[2], -1.0, 1.0))

@@ -86,6 +86,7 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
         state_io.save_arrays(out_dir / "demos.npz", dict(
             qpos=qpos, qvel=qvel, phase=phase, action=action, variant=variants,
             mocap_pos=final["data.mocap_pos"], mocap_quat=final["data.mocap_quat"],
+            bolt_pos=final["bolt_pos"],
             success=final["success"]))
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
