@@ -8,7 +8,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-git rev-parse HEAD 2>/dev/null | tee "$OUT/commit.txt"
+echo "${FRX_COMMIT:-unknown (pass FRX_COMMIT=$(git rev-parse HEAD) from the caller; the device copy has no .git)}" | tee "$OUT/commit.txt"
 python3 -m frx.cli bench bench.batch_sizes="${BENCH_SIZES:-[128,1024,4096,16384]}" bench.steps=50 \
   --json "$OUT/bench.json" 2>&1 | grep -v -i warp | tee "$OUT/bench.txt"
 python3 -m frx.cli collect-demos demos.episodes="${EPISODES:-512}" demos.batch="${EPISODES:-512}" \
