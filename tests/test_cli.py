@@ -31,7 +31,7 @@ def test_collect_demos_smoke(tmp_path):
     assert m["episodes"] == 2 and 0.0 <= m["full"] <= 1.0
     with np.load(out / "demos.npz") as z:
         assert z["action"].shape == (560, 2, 7)
-        assert np.all(np.abs(z["action"]) <= 1.0 + 1e-6) or np.isfinite(z["action"]).all()
+        assert np.isfinite(z["action"]).all()
         assert z["qpos"].shape[:2] == (560, 2)
     for bank in ("start_insert.npz", "start_rotate.npz"):
         assert (out / bank).exists()

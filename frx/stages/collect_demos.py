@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from frx.sim import state_io
 from frx.sim.expert import Expert
-from frx.sim.wrench_task import INSERT, ROTATE, EnvState, WrenchTask
+from frx.sim.wrench_task import INSERT, ROTATE, WrenchTask
 
 
 def _expert_chunk(task: WrenchTask, expert: Expert, steps: int):
@@ -39,10 +39,11 @@ def _expert_chunk(task: WrenchTask, expert: Expert, steps: int):
     return run
 
 
-def per_phase_success(final: EnvState) -> dict[str, float]:
-    reached1 = np.asarray(final.phase >= INSERT) | np.asarray(final.success)
-    reached2 = np.asarray(final.phase >= ROTATE) | np.asarray(final.success)
-    full = np.asarray(final.success)
+def per_phase_success(final: dict[str, np.ndarray]) -> dict[str, float]:
+    """Per-phase success from saved final states (each phase conditioned on reaching it)."""
+    full = final["success"]
+    reached1 = (final["phase"] >= INSERT) | full
+    reached2 = (final["phase"] >= ROTATE) | full
     ratio = lambda a, b: float(a.sum() / max(b.sum(), 1))  # noqa: E731
     return {"grasp": float(reached1.mean()), "insert": ratio(reached2, reached1),
             "rotate": ratio(full, reached2), "full": float(full.mean()), "episodes": int(full.size)}
@@ -68,8 +69,7 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
             recs.append([np.asarray(r) for r in rec])
     cat = lambda xs: {k: np.concatenate([x[k] for x in xs])[:episodes] for k in xs[0]}  # noqa: E731
     final, b1, b2 = cat(finals), cat(banks1), cat(banks2)
-    final_state = state_io.restore(task, final)
-    metrics = per_phase_success(final_state)
+    metrics = per_phase_success(final)
     variants = final["variant"]
     metrics["per_variant_full"] = {int(v): float(final["success"][variants == v].mean())
                                    for v in np.unique(variants)}
