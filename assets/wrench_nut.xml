@@ -8,7 +8,7 @@
 -->
 <mujoco model="wrench_nut">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.005" integrator="implicitfast" cone="pyramidal" impratio="10"
+  <option timestep="0.005" integrator="implicitfast" cone="pyramidal" impratio="1"
           iterations="8" ls_iterations="8">
     <flag eulerdamp="disable"/>
   </option>
@@ -54,6 +54,8 @@
          carry mocap poses down to child bodies such as the nut. -->
     <body name="bolt" pos="0 0.1 0">
       <geom name="bolt_post" type="box" pos="0 0 0.015" size="0.006 0.006 0.015" rgba="0.4 0.4 0.42 1"/>
+      <!-- Flange under the nut: the jaws bottom out on it instead of sliding down past the nut. -->
+      <geom name="flange" type="box" pos="0 0 0.0275" size="0.022 0.022 0.0025" rgba="0.35 0.35 0.37 1"/>
       <geom name="bolt_stub" type="box" pos="0 0 0.044" size="0.004 0.004 0.004" rgba="0.4 0.4 0.42 1"/>
       <body name="nut" pos="0 0 0.03">
         <joint name="nut_hinge" type="hinge" axis="0 0 1" frictionloss="0.25" damping="0.02" armature="0.002"/>
@@ -102,12 +104,14 @@
                   <inertial pos="0 0 0.02" mass="0.03" diaginertia="1e-5 1e-5 1e-5"/>
                   <geom name="finger_l" type="box" pos="0 0 0.02" size="0.009 0.004 0.025" rgba="0.85 0.3 0.2 1"/>
                   <geom name="tooth_l" type="box" pos="0 -0.0035 -0.0055" size="0.009 0.0035 0.0015" rgba="0.85 0.3 0.2 1"/>
+                  <geom name="cap_l" type="box" pos="0 -0.0035 0.0055" size="0.009 0.0035 0.0015" rgba="0.85 0.3 0.2 1"/>
                 </body>
                 <body name="finger_r" pos="0 -0.004 0" gravcomp="1">
                   <joint name="finger_r" class="finger" axis="0 -1 0"/>
                   <inertial pos="0 0 0.02" mass="0.03" diaginertia="1e-5 1e-5 1e-5"/>
                   <geom name="finger_r" type="box" pos="0 0 0.02" size="0.009 0.004 0.025" rgba="0.85 0.3 0.2 1"/>
                   <geom name="tooth_r" type="box" pos="0 0.0035 -0.0055" size="0.009 0.0035 0.0015" rgba="0.85 0.3 0.2 1"/>
+                  <geom name="cap_r" type="box" pos="0 0.0035 0.0055" size="0.009 0.0035 0.0015" rgba="0.85 0.3 0.2 1"/>
                 </body>
               </body>
             </body>
@@ -122,11 +126,16 @@
     <pair geom1="finger_r" geom2="handle" condim="4" friction="1.2 1.2 0.01 0.0001 0.0001"/>
     <pair geom1="tooth_l" geom2="handle"/>
     <pair geom1="tooth_r" geom2="handle"/>
+    <pair geom1="cap_l" geom2="handle"/>
+    <pair geom1="cap_r" geom2="handle"/>
     <pair geom1="handle" geom2="cradle_a"/>
     <pair geom1="handle" geom2="cradle_b"/>
     <pair geom1="handle" geom2="table"/>
     <pair geom1="finger_l" geom2="table"/>
     <pair geom1="finger_r" geom2="table"/>
+    <pair geom1="jaw_l" geom2="flange" friction="0.3"/>
+    <pair geom1="jaw_r" geom2="flange" friction="0.3"/>
+    <pair geom1="jaw_back" geom2="flange" friction="0.3"/>
     <pair geom1="jaw_l" geom2="nut_0" friction="0.3"/>
     <pair geom1="jaw_l" geom2="nut_1" friction="0.3"/>
     <pair geom1="jaw_l" geom2="nut_2" friction="0.3"/>

@@ -21,3 +21,7 @@ camera:
 video:
   episodes: 2
   fps: 20
+
+coupling:
+  offsets_mm: [-10, -6, -3, -1.5, 0, 1.5, 3, 6, 10]
+  depths: [1.0, 0.83, 0.67, 0.5, 0.33, 0.17]

@@ -54,8 +54,36 @@ def collect_demos(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG)
     typer.echo(f"collect-demos -> {out}")
     typer.echo("  expert success: " + ", ".join(
         f"{k} {metrics[k]:.3f}" for k in ("grasp", "insert", "rotate", "full")))
-    typer.echo(f"  per variant (full): {metrics['per_variant_full']}  episodes: {metrics['episodes']}"
-               f"  nan resets: {metrics['nan_resets']}  wall: {metrics['wall_time_s']:.1f}s")
+    for v, m in metrics["per_variant"].items():
+        rates = ", ".join(f"{k} {m[k]:.3f}" for k in ("grasp", "insert", "rotate", "full"))
+        typer.echo(f"  variant {v}: {rates} ({m['episodes']} episodes)")
+    typer.echo(f"  episodes: {metrics['episodes']}  nan resets: {metrics['nan_resets']}"
+               f"  wall: {metrics['wall_time_s']:.1f}s")
+
+
+@app.command("coupling", context_settings=_EXTRA)
+def coupling(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
+    """Coupling study: grasp offset -> insertion, engagement depth -> rotation (needs collect-demos)."""
+    cfg = _setup(config, ctx.args, debug)
+    from frx.stages import coupling as stage
+
+    bank = Path(cfg.run_dir) / "demos" / "start_rotate.npz"
+    if not bank.exists():
+        typer.echo(f"frx: error: {bank} is missing; run `frx collect-demos run_dir={cfg.run_dir}` first",
+                   err=True)
+        raise typer.Exit(2)
+    c = cfg.coupling
+    out = Path(cfg.run_dir) / "coupling"
+    res = stage.run(make_task(cfg), bank, out, [float(x) / 1000 for x in c.offsets_mm],
+                    [float(x) for x in c.depths], int(c.per_point), int(cfg.seed))
+    typer.echo(f"coupling -> {out}")
+    g, d = res["grasp_offset"], res["depth"]
+    typer.echo("  offset mm   nominal  privileged")
+    for o, a, b in zip(c.offsets_mm, g["nominal_insert"], g["privileged_insert"], strict=True):
+        typer.echo(f"  {float(o):9.1f}   {a:7.3f}  {b:10.3f}")
+    typer.echo("  depth   turned>=60  predicate")
+    for x, a, b in zip(d["depth"], d["turned_60"], d["rotated_predicate"], strict=True):
+        typer.echo(f"  {x:5.2f}   {a:10.3f}  {b:9.3f}")
 
 
 @app.command("video", context_settings=_EXTRA)

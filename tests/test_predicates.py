@@ -83,7 +83,7 @@ def test_inserted_true_and_each_tolerance_false(task, base, check):
     assert bool(check(_at_nut(task, base, depth=0.9, dyaw=np.pi / 3))[0].inserted)
     assert not bool(check(_at_nut(task, base, depth=0.3))[0].inserted)  # too shallow
     assert not bool(check(_at_nut(task, base, depth=0.9, dx=0.004))[0].inserted)  # off axis
-    assert not bool(check(_at_nut(task, base, depth=0.9, dyaw=0.2))[0].inserted)  # misaligned
+    assert not bool(check(_at_nut(task, base, depth=0.9, dyaw=0.25))[0].inserted)  # misaligned
     assert not bool(check(_at_nut(task, base, depth=0.9, tilt=0.3))[0].inserted)  # tilted
 
 

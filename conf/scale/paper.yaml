@@ -7,3 +7,5 @@ demos:
 bench:
   batch_sizes: [128, 512, 1024, 2048, 4096, 8192, 16384]
   steps: 50
+coupling:
+  per_point: 128

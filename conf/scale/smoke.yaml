@@ -7,3 +7,5 @@ demos:
 bench:
   batch_sizes: [2, 4]
   steps: 3
+coupling:
+  per_point: 2

@@ -8,6 +8,7 @@ without recovery behaviours, so its terminal states are narrow, as the paper's e
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jp
@@ -30,15 +31,26 @@ class ExpertConfig:
     press: float = 0.0  # extra downward target during ROTATE (m); 0 holds the height
     # Perturbations used by the coupling study: the insertion controller can be told to
     # assume the nominal grasp, and the insertion can stop at a chosen engagement depth.
-    nominal_grasp: bool = False
-    insert_depth: float = 1.0  # target jaw/nut overlap as a fraction of the jaw height
+    nominal_grasp: bool = False  # the insertion assumes the wrench sits centred in the hand
 
 
-def _pose_action(tcp_pos, tcp_quat, goal_pos, goal_quat, grip, speed, cfg: ExpertConfig):
-    dp = goal_pos - tcp_pos
+class Perturbation(NamedTuple):
+    """Per-env knobs of the coupling study (arrays, so one compiled program covers a sweep)."""
+
+    grasp_offset: jax.Array  # grasp this far (m) along the handle from its centre
+    insert_depth: jax.Array  # jaw/nut overlap (fraction of the jaw height) to insert and hold
+
+
+def _pose_action(state: EnvState, goal_pos, goal_quat, grip, speed, cfg: ExpertConfig):
+    """Move the controller's target (not the TCP) towards the goal at a bounded rate.
+
+    Deltas relative to the target keep the commanded pose exactly at the goal once reached;
+    deltas relative to the TCP would leave a blocked hand's target running ahead (the servo
+    then pushes with kp * lead, e.g. 60 N into the nut)."""
+    dp = goal_pos - state.target_pos
     n = jp.linalg.norm(dp)
     dp = dp * jp.minimum(1.0, speed / jp.maximum(n, 1e-9)) * cfg.pos_gain
-    dq = bmath.quat_mul(goal_quat, bmath.quat_inv(tcp_quat))
+    dq = bmath.quat_mul(goal_quat, bmath.quat_inv(state.target_quat))
     dq = dq * jp.sign(dq[0] + 1e-12)
     angle = 2.0 * jp.arccos(jp.clip(dq[0], -1.0, 1.0))
     axis = dq[1:] / jp.maximum(jp.linalg.norm(dq[1:]), 1e-9)
@@ -64,17 +76,20 @@ class Expert:
         self.task = task
         self.config = config or ExpertConfig()
 
-    def act(self, state: EnvState) -> jax.Array:
+    def act(self, state: EnvState, perturb: Perturbation | None = None) -> jax.Array:
         """7-D action for one env in whatever phase it is in."""
+        if perturb is None:
+            perturb = Perturbation(jp.asarray(0.0), jp.asarray(1.0))
         return jax.lax.switch(jp.clip(state.phase, 0, 2),
-                              [self._grasp, self._insert, self._rotate], state)
+                              [self._grasp, self._insert, self._rotate], state, perturb)
 
     # -------------------------------------------------------------- GRASP
-    def _grasp(self, state: EnvState) -> jax.Array:
+    def _grasp(self, state: EnvState, p: Perturbation) -> jax.Array:
         task, cfg = self.task, self.config
         tcp_pos, tcp_quat = task.tcp_pose(state)
         wpos, wquat = task.wrench_pose(state.data)
-        grasp_pos = wpos + bmath.rotate(jp.asarray(task.handle_pos), wquat)
+        grasp_pos = wpos + bmath.rotate(
+            jp.asarray(task.handle_pos) + jp.stack([p.grasp_offset, 0.0, 0.0]), wquat)
         # Fingers close across the handle's width: the hand's y axis along the wrench's y.
         goal_quat = _yaw_quat(_yaw_of(wquat))
         above = grasp_pos + jp.array([0.0, 0.0, cfg.pregrasp_height])
@@ -102,14 +117,20 @@ class Expert:
         speed = jp.where(aligned & ~(holding | carrying), cfg.fine_speed, cfg.max_speed)
         grip = jp.where(holding | carrying | at_grasp | closing, 1.0, -1.0)
         goal_quat = jp.where(holding | carrying, tcp_quat, goal_quat)
-        return _pose_action(tcp_pos, tcp_quat, goal, goal_quat, grip, speed, cfg)
+        return _pose_action(state, goal, goal_quat, grip, speed, cfg)
 
     # -------------------------------------------------------------- INSERT
     def nominal_hand_from_wrench(self) -> tuple[jax.Array, jax.Array]:
         """Where the wrench sits in the hand for the expert's own grasp (handle centred, level)."""
         return -jp.asarray(self.task.handle_pos), jp.array([1.0, 0.0, 0.0, 0.0])
 
-    def _insert(self, state: EnvState) -> jax.Array:
+    def _seat_z(self, state: EnvState, depth) -> jax.Array:
+        """Slot-centre height at which the jaws overlap the nut by `depth` of their height."""
+        nut_top = state.bolt_pos[2] + self.task.nut_base_z + self.task.config.nut_height
+        jh = self.task.config.jaw_height
+        return nut_top - depth * jh + jh / 2.0 + 0.0005
+
+    def _insert(self, state: EnvState, p: Perturbation) -> jax.Array:
         task, cfg = self.task, self.config
         tcp_pos, tcp_quat = task.tcp_pose(state)
         wpos, wquat = task.wrench_pose(state.data)
@@ -122,11 +143,8 @@ class Expert:
         nut_yaw = state.data.qpos[task.idx.nut_qpos]
         wyaw = _yaw_of(bmath.quat_mul(tcp_quat, rel_quat))
         goal_wyaw = wyaw - _wrap(wyaw - nut_yaw, jp.pi / 3.0)
-        nut_bottom = bolt[2] + task.nut_base_z
-        nut_top = nut_bottom + task.config.nut_height
-        jh = task.config.jaw_height
-        seat_z = nut_top - cfg.insert_depth * jh + jh / 2.0 + 0.0005
-        hover_z = nut_top + cfg.hover + jh / 2.0
+        seat_z = self._seat_z(state, p.insert_depth)
+        hover_z = self._seat_z(state, 0.0) + cfg.hover
         # Hand goal such that the (believed) slot pose equals the goal slot pose.
         goal_wquat = _yaw_quat(goal_wyaw)
         goal_hquat = bmath.quat_mul(goal_wquat, bmath.quat_inv(rel_quat))
@@ -144,17 +162,20 @@ class Expert:
         # Keep hovering height until aligned; never drag sideways while the jaws are low.
         goal = jp.where(~aligned & low, hand_goal(believed_slot[2] + 0.004), goal)
         speed = jp.where(low | aligned, cfg.fine_speed, cfg.max_speed)
-        return _pose_action(tcp_pos, tcp_quat, goal, goal_hquat, 1.0, speed, cfg)
+        return _pose_action(state, goal, goal_hquat, 1.0, speed, cfg)
 
     # -------------------------------------------------------------- ROTATE
-    def _rotate(self, state: EnvState) -> jax.Array:
+    def _rotate(self, state: EnvState, p: Perturbation) -> jax.Array:
         task, cfg = self.task, self.config
-        tcp_pos, tcp_quat = task.tcp_pose(state)
         bolt = state.bolt_pos
-        # Swing the hand counter-clockwise about the bolt axis, keeping its height.
+        tcp_pos, _ = task.tcp_pose(state)
+        wpos, _ = task.wrench_pose(state.data)
+        # Swing the commanded pose counter-clockwise about the bolt axis while holding the slot
+        # at the engagement depth `insert_depth` (minus an optional press).
         dq = _yaw_quat(cfg.rotate_rate)
-        arm = tcp_pos - bolt
+        arm = state.target_pos - bolt
         goal = bolt + bmath.rotate(arm, dq)
-        goal = goal.at[2].set(tcp_pos[2] - cfg.press)
-        goal_quat = bmath.quat_mul(dq, tcp_quat)
-        return _pose_action(tcp_pos, tcp_quat, goal, goal_quat, 1.0, cfg.max_speed, cfg)
+        seat_z = self._seat_z(state, p.insert_depth)
+        goal = goal.at[2].set(tcp_pos[2] + (seat_z - wpos[2]) - cfg.press)
+        goal_quat = bmath.quat_mul(dq, state.target_quat)
+        return _pose_action(state, goal, goal_quat, 1.0, cfg.max_speed, cfg)

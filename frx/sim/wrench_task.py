@@ -52,7 +52,9 @@ class TaskConfig:
     grasp_lift: float = 0.012  # handle bottom above the holder lips (m)
     insert_axis_tol: float = 0.0025  # slot centre to bolt axis (m)
     insert_tilt_tol: float = 0.17  # wrench normal vs bolt axis (rad, ~10 deg)
-    insert_yaw_tol: float = 0.10  # jaw faces vs nut flats (rad, ~6 deg)
+    # Jaw faces vs nut flats: the slot's own angular play (clearance-dependent, 5-9 deg for
+    # these variants; a nut inside the slot cannot be further off) plus this margin (rad).
+    insert_yaw_margin: float = 0.06
     insert_depth_min: float = 0.5  # jaw/nut overlap as a fraction of jaw height
     rotate_goal: float = np.deg2rad(60.0)
     # Numerics guard: an env with |qvel| above this (or any NaN) is reset and counted.
@@ -202,6 +204,13 @@ class WrenchTask:
 
     def across_flats(self, variant: jax.Array) -> jax.Array:
         return jp.asarray(self.config.across_flats, dtype=jp.float32)[variant]
+
+    def yaw_play(self, variant: jax.Array) -> jax.Array:
+        """Largest turn of the nut inside the slot: its width (2 af / sqrt 3) cos(30 deg - t)
+        reaches the slot width af + clearance."""
+        af = self.across_flats(variant)
+        c = jp.clip(jp.sqrt(3.0) / 2.0 * (1.0 + self.config.clearance / af), -1.0, 1.0)
+        return jp.pi / 6.0 - jp.arccos(c)
 
     # ----------------------------------------------------------------- reset
     def reset(self, key: jax.Array, variant: jax.Array | None = None) -> EnvState:
@@ -354,8 +363,9 @@ class WrenchTask:
     def inserted(self, state: EnvState) -> jax.Array:
         cfg = self.config
         e = self.insertion_geometry(state)
+        yaw_tol = self.yaw_play(state.variant) + cfg.insert_yaw_margin
         return ((e["offset"] < cfg.insert_axis_tol) & (e["tilt"] < cfg.insert_tilt_tol)
-                & (e["yaw_error"] < cfg.insert_yaw_tol) & (e["depth"] >= cfg.insert_depth_min))
+                & (e["yaw_error"] < yaw_tol) & (e["depth"] >= cfg.insert_depth_min))
 
     def rotated(self, state: EnvState, inserted: jax.Array | None = None) -> jax.Array:
         if inserted is None:

@@ -71,8 +71,8 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
     final, b1, b2 = cat(finals), cat(banks1), cat(banks2)
     metrics = per_phase_success(final)
     variants = final["variant"]
-    metrics["per_variant_full"] = {int(v): float(final["success"][variants == v].mean())
-                                   for v in np.unique(variants)}
+    metrics["per_variant"] = {int(v): per_phase_success({k: a[variants == v] for k, a in final.items()})
+                              for v in np.unique(variants)}
     metrics["nan_resets"] = int(final["nan_resets"].sum())
     metrics["wall_time_s"] = time.time() - t0
     ok1 = (final["phase"] >= INSERT) | final["success"]
