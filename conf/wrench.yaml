@@ -1,12 +1,14 @@
 # The wrench-nut experiment. Every stage reads this; override any key from the CLI:
 #   frx collect-demos --config wrench scale=smoke run_dir=runs/dev seed=1
+# The scale preset comes after this file, so its counts override the values below.
 defaults:
-  - scale: paper
   - _self_
+  - scale: paper
 
 run_dir: runs/wrench
 phase: 1          # 1..3: GRASP, INSERT, ROTATE
 seed: 0
+reward: constant  # train-residual: constant (beta) or foresight (beta * p_phi)
 
 task:
   substeps: 10
@@ -25,3 +27,27 @@ video:
 coupling:
   offsets_mm: [-10, -6, -3, -1.5, 0, 1.5, 3, 6, 10]
   depths: [1.0, 0.83, 0.67, 0.5, 0.33, 0.17]
+
+base:             # flow-matching chunk policy (the pi0 stand-in)
+  horizon: 20
+  hidden: 512
+  depth: 3
+  flow_steps: 10
+  lr: 3.0e-4
+
+residual:
+  alpha: 0.1
+  lstm: [256, 256]
+  mlp: [512, 256, 128]
+
+ppo:
+  rollout_len: 64
+  epochs: 4
+  minibatches: 4
+  gamma: 0.99
+  lam: 0.95
+  clip: 0.2
+  vf_coef: 0.5
+  ent_coef: 0.0
+  lr: 3.0e-4
+  max_grad_norm: 0.5

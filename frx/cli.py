@@ -120,6 +120,126 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         json_out.write_text(json.dumps(rows, indent=2))
 
 
+def _flow(cfg):
+    from frx.policies.flow import FlowConfig
+
+    b = cfg.base
+    return FlowConfig(horizon=int(b.horizon), hidden=int(b.hidden), depth=int(b.depth),
+                      steps=int(b.flow_steps))
+
+
+def _need(path: Path, stage: str, run_dir) -> None:
+    if not path.exists():
+        typer.echo(f"frx: error: {path} is missing; run `frx {stage} run_dir={run_dir}` first", err=True)
+        raise typer.Exit(2)
+
+
+@app.command("train-base", context_settings=_EXTRA)
+def train_base(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
+    """Behaviour-clone the flow-matching base policies: one per phase and one end-to-end."""
+    cfg = _setup(config, ctx.args, debug)
+    from frx.sim import state_io
+    from frx.stages import train_base as stage
+
+    run_dir = Path(cfg.run_dir)
+    demos_path = run_dir / "demos" / "demos.npz"
+    _need(demos_path, "collect-demos", run_dir)
+    demos = state_io.load(demos_path)
+    task = make_task(cfg)
+    b = cfg.base
+    for which in (0, 1, 2, stage.E2E):
+        name = f"phase_{which + 1}" if which != stage.E2E else stage.E2E
+        m = stage.train_one(task, demos, which, _flow(cfg), int(b.steps), int(b.batch), float(b.lr),
+                            int(cfg.seed), run_dir / "base" / name)
+        typer.echo(f"train-base {name}: {m['samples']} samples, final loss {m['final_loss']:.4f}, "
+                   f"{m['wall_time_s']:.1f}s")
+
+
+def _ppo(cfg):
+    from frx.rl.ppo import PPOConfig
+
+    p = cfg.ppo
+    return PPOConfig(num_envs=int(p.num_envs), rollout_len=int(p.rollout_len), epochs=int(p.epochs),
+                     minibatches=int(p.minibatches), gamma=float(p.gamma), lam=float(p.lam),
+                     clip=float(p.clip), vf_coef=float(p.vf_coef), ent_coef=float(p.ent_coef),
+                     lr=float(p.lr), max_grad_norm=float(p.max_grad_norm))
+
+
+def _net_sizes(cfg) -> dict:
+    return {"lstm": tuple(int(x) for x in cfg.residual.lstm), "mlp": tuple(int(x) for x in cfg.residual.mlp)}
+
+
+@app.command("train-residual", context_settings=_EXTRA)
+def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+                   phase: int = typer.Option(None, "--phase", help="1..3 (same as phase=)")) -> None:
+    """PPO on a residual over the frozen base of one phase (reward=constant or foresight)."""
+    args = list(ctx.args) + ([f"phase={phase}"] if phase is not None else [])
+    cfg = _setup(config, args, debug)
+    from frx.sim import state_io
+    from frx.stages import train_residual as stage
+
+    run_dir, k = Path(cfg.run_dir), int(cfg.phase) - 1
+    base_dir = run_dir / "base" / f"phase_{k + 1}"
+    _need(base_dir / "params", "train-base", run_dir)
+    if cfg.reward != "constant":
+        typer.echo("frx: error: reward=foresight needs the foresight predictor (fit-predictor), "
+                   "which is not built yet; use reward=constant", err=True)
+        raise typer.Exit(2)
+    bank = None
+    if k > 0:
+        bank_path = run_dir / "demos" / ("start_insert.npz" if k == 1 else "start_rotate.npz")
+        _need(bank_path, "collect-demos", run_dir)
+        bank = state_io.load(bank_path)
+    r = cfg.residual
+    out = run_dir / "residual" / str(cfg.reward) / f"phase_{k + 1}"
+    m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),
+                  int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg))
+    typer.echo(f"train-residual phase {k + 1} -> {out}: {m['samples']} samples, "
+               f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
+
+
+@app.command("evaluate", context_settings=_EXTRA)
+def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
+    """Success of each method at every granularity: E episodes x S seeds, mean +- std."""
+    cfg = _setup(config, ctx.args, debug)
+    from frx import checkpoints
+    from frx.policies.encoder import wrist_trunk_params
+    from frx.stages import evaluate as stage
+    from frx.stages.train_base import E2E, load_policy
+
+    run_dir = Path(cfg.run_dir)
+    task = make_task(cfg)
+    flow = _flow(cfg)
+    bases = []
+    for name in ("phase_1", "phase_2", "phase_3", E2E):
+        _need(run_dir / "base" / name / "params", "train-base", run_dir)
+        policy, params = load_policy(task, flow, run_dir / "base" / name)
+        bases.append(params)
+    banks = stage.banks_from(run_dir)
+    e = cfg.eval
+    episodes, seeds = int(e.episodes), int(e.seeds)
+    results = {}
+    plain = stage.make_rollout(task, policy, None, 0.0, episodes)
+    results["base_e2e"] = stage.evaluate(task, plain, stage.Method((bases[3],) * 3, None, None), banks,
+                                         ["full"], episodes, seeds)
+    results["base_chained"] = stage.evaluate(task, plain, stage.Method(tuple(bases[:3]), None, None),
+                                             banks, list(stage.GRANULARITIES), episodes, seeds)
+    res_dirs = [run_dir / "residual" / "constant" / f"phase_{k}" / "params" for k in (1, 2, 3)]
+    if all(p.exists() for p in res_dirs):
+        net = stage.residual_net(**_net_sizes(cfg))
+        like = stage.residual_params_like(task, net)
+        res = tuple(checkpoints.load(p, like) for p in res_dirs)
+        trunks = tuple(wrist_trunk_params(b) for b in bases[:3])
+        rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
+        results["residual"] = stage.evaluate(task, rollout, stage.Method(tuple(bases[:3]), res, trunks),
+                                             banks, list(stage.GRANULARITIES), episodes, seeds)
+    else:
+        typer.echo("evaluate: no constant-reward residuals yet (train-residual --phase 1..3); "
+                   "evaluating the bases only")
+    table = stage.write(results, run_dir / "eval", episodes, seeds)
+    typer.echo(table)
+
+
 def main() -> None:
     # MJX prints a note about optional Warp backends at import; keep stdout for our output.
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")

@@ -43,6 +43,16 @@ def validate(cfg: DictConfig) -> None:
     _check(len(cfg.task.horizons) == 3 and min(cfg.task.horizons) > 0, "task.horizons",
            "three positive integers", list(cfg.task.horizons))
     _check(0 < cfg.task.clearance < 0.002, "task.clearance", "(0, 0.002) m", cfg.task.clearance)
+    _check(cfg.camera.height % 8 == 0 and cfg.camera.width % 8 == 0, "camera.height/width",
+           "multiples of 8", f"{cfg.camera.height}x{cfg.camera.width}")
+    _check(cfg.reward in ("constant", "foresight"), "reward", "constant | foresight", cfg.reward)
+    _check(cfg.ppo.num_envs > 0 and cfg.ppo.minibatches > 0 and cfg.ppo.num_envs % cfg.ppo.minibatches == 0,
+           "ppo.minibatches", f"a divisor of ppo.num_envs={cfg.ppo.num_envs}", cfg.ppo.minibatches)
+    _check(0 < cfg.residual.alpha <= 1, "residual.alpha", "(0, 1]", cfg.residual.alpha)
+    _check(cfg.eval.episodes > 0 and cfg.eval.seeds > 0, "eval.episodes/seeds", "> 0",
+           f"{cfg.eval.episodes}/{cfg.eval.seeds}")
+    _check(cfg.base.steps > 0 and cfg.base.batch > 0, "base.steps/batch", "> 0",
+           f"{cfg.base.steps}/{cfg.base.batch}")
 
 
 def to_yaml(cfg: DictConfig) -> str:

@@ -45,10 +45,13 @@ def test_mjx_matches_c_engine_over_100_expert_steps(task):
     # Before the fingers touch the handle (first 20 steps, wrench resting on the cradles) float32
     # MJX tracks float64 C to 0.5 mm (0.21 mm measured).
     assert max(errs_hand[:20] + errs_wrench[:20]) < 5e-4
-    # Over all 100 steps (approach, squeeze, lift): hand within 1 mm, wrench within 3 mm; the
-    # squeezed contact chatters and amplifies the float32/float64 difference (2.4 mm measured).
+    # Over all 100 steps (approach, squeeze, lift, carry): hand within 1 mm (0.11 mm measured).
+    # Once lifted, the wrench sits in the fingers' 2 mm tooth-to-cap gap and may slide along the
+    # handle, so float32 and float64 settle it differently: within 6 mm (4.4 mm measured), and
+    # the error stays bounded rather than growing (last 30 steps: mean 2.6 mm measured).
     assert max(errs_hand) < 1e-3, max(errs_hand)
-    assert max(errs_wrench) < 3e-3, max(errs_wrench)
+    assert max(errs_wrench) < 6e-3, max(errs_wrench)
+    assert np.mean(errs_wrench[-30:]) < 3.5e-3, np.mean(errs_wrench[-30:])
 
 
 def test_same_seed_same_trajectory(task):

@@ -9,3 +9,14 @@ bench:
   steps: 50
 coupling:
   per_point: 128
+base:
+  steps: 3000
+  batch: 256
+residual:
+  warmup_iters: 10
+  iters: 75           # 75 x 512 envs x 64 steps = 2.5M samples >= the paper's 300 x 128 envs
+ppo:
+  num_envs: 512
+eval:
+  episodes: 512
+  seeds: 4

@@ -9,3 +9,22 @@ bench:
   steps: 3
 coupling:
   per_point: 2
+base:
+  steps: 2
+  batch: 2
+  hidden: 32
+  depth: 1
+  flow_steps: 2
+residual:
+  warmup_iters: 1
+  iters: 1
+  lstm: [8, 8]
+  mlp: [16]
+ppo:
+  num_envs: 2
+  rollout_len: 3
+  epochs: 1
+  minibatches: 1
+eval:
+  episodes: 2
+  seeds: 1

@@ -61,3 +61,11 @@ def restore(task: WrenchTask, arrays: dict[str, np.ndarray]) -> EnvState:
 def _forward(task: WrenchTask, state: EnvState) -> mjx.Data:
     fwd = jax.jit(jax.vmap(lambda s: mjx.forward(task.model_of(s), s.data)))
     return fwd(state)
+
+
+def from_arrays(task: WrenchTask, arrays: dict[str, jax.Array], template: EnvState) -> EnvState:
+    """Pure, jit-able restore of ONE env from one row of bank arrays (vmap it over a batch)."""
+    data = template.data.replace(**{k: arrays[f"data.{k}"] for k in _DATA_FIELDS})
+    fields = {f: arrays[f] for f in template.__dataclass_fields__ if f != "data" and f in arrays}
+    state = template.replace(data=data, **fields)
+    return state.replace(data=mjx.forward(task.model_of(state), state.data))

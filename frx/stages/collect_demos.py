@@ -28,7 +28,7 @@ def _expert_chunk(task: WrenchTask, expert: Expert, steps: int):
         to2 = (nxt.phase == ROTATE) & (state.phase < ROTATE)
         pick = lambda m, a, b: jax.tree.map(lambda x, y: jp.where(  # noqa: E731
             m.reshape(m.shape + (1,) * (x.ndim - 1)), x, y), a, b)
-        rec = (state.data.qpos, state.data.qvel, state.phase, action)
+        rec = (state.data.qpos, state.data.qvel, state.phase, action, state.done)
         return (nxt, pick(to1, nxt, bank1), pick(to2, nxt, bank2)), rec
 
     @jax.jit
@@ -81,10 +81,10 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
         sel = {k: v[ok] for k, v in bank.items()}
         state_io.save_arrays(out_dir / f"{name}.npz", sel)
     if save_demos:
-        qpos, qvel, phase, action = (np.concatenate([r[j] for r in recs], axis=1)[:, :episodes]
-                                     for j in range(4))
+        qpos, qvel, phase, action, done = (np.concatenate([r[j] for r in recs], axis=1)[:, :episodes]
+                                           for j in range(5))
         state_io.save_arrays(out_dir / "demos.npz", dict(
-            qpos=qpos, qvel=qvel, phase=phase, action=action, variant=variants,
+            qpos=qpos, qvel=qvel, phase=phase, action=action, done=done, variant=variants,
             mocap_pos=final["data.mocap_pos"], mocap_quat=final["data.mocap_quat"],
             bolt_pos=final["bolt_pos"],
             success=final["success"]))

@@ -1,0 +1,87 @@
+"""Flow-matching action-chunk policy (pi0's training objective), in flax.
+
+Training: x_tau = (1 - tau) * noise + tau * actions, the network predicts the velocity
+(actions - noise) given the observation embedding, x_tau and tau; squared error, masked where a
+chunk runs past the end of its phase. Sampling: Euler from tau = 0 (noise) to 1 in `steps`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jp
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowConfig:
+    horizon: int = 20
+    action_dim: int = 7
+    hidden: int = 512
+    depth: int = 3
+    steps: int = 10
+
+
+class VelocityNet(nn.Module):
+    encoder: Callable[[], nn.Module]
+    cfg: FlowConfig
+
+    def setup(self):
+        self.enc = self.encoder()
+        self.hidden = [nn.Dense(self.cfg.hidden) for _ in range(self.cfg.depth)]
+        self.out = nn.Dense(self.cfg.horizon * self.cfg.action_dim)
+
+    def embed(self, obs):
+        return self.enc(obs)
+
+    def velocity(self, emb, x, tau):
+        freqs = jp.exp(jp.linspace(0.0, 4.0, 8))
+        t_emb = jp.concatenate([jp.sin(tau[:, None] * freqs), jp.cos(tau[:, None] * freqs)], -1)
+        h = jp.concatenate([emb, x.reshape(x.shape[0], -1), t_emb], -1)
+        for layer in self.hidden:
+            h = nn.gelu(layer(h))
+        return self.out(h).reshape(x.shape)
+
+    def __call__(self, obs, x, tau):
+        return self.velocity(self.embed(obs), x, tau)
+
+
+class FlowPolicy:
+    """Implements the BasePolicy protocol (frx.policies.base)."""
+
+    def __init__(self, encoder: Callable[[], nn.Module], cfg: FlowConfig | None = None):
+        self.cfg = cfg or FlowConfig()
+        self.horizon, self.action_dim = self.cfg.horizon, self.cfg.action_dim
+        self.net = VelocityNet(encoder, self.cfg)
+
+    def init(self, key: jax.Array, obs: Any) -> Any:
+        b = jax.tree.leaves(obs)[0].shape[0]
+        x = jp.zeros((b, self.horizon, self.action_dim))
+        return self.net.init(key, obs, x, jp.zeros(b))
+
+    def loss(self, params: Any, obs: Any, actions: jax.Array, mask: jax.Array,
+             key: jax.Array) -> jax.Array:
+        """Masked flow-matching loss; actions [B, H, A], mask [B, H]."""
+        k_noise, k_tau = jax.random.split(key)
+        noise = jax.random.normal(k_noise, actions.shape)
+        tau = jax.random.uniform(k_tau, (actions.shape[0],))
+        x = (1 - tau[:, None, None]) * noise + tau[:, None, None] * actions
+        v = self.net.apply(params, obs, x, tau)
+        err = jp.sum((v - (actions - noise)) ** 2, -1)
+        return jp.sum(err * mask) / jp.maximum(jp.sum(mask), 1.0)
+
+    def sample_chunk(self, params: Any, obs: Any, key: jax.Array) -> jax.Array:
+        b = jax.tree.leaves(obs)[0].shape[0]
+        x = jax.random.normal(key, (b, self.horizon, self.action_dim))
+        dt = 1.0 / self.cfg.steps
+        emb = self.net.apply(params, obs, method=VelocityNet.embed)  # images encoded once
+
+        def euler(x, i):
+            v = self.net.apply(params, emb, x, jp.full((b,), i * dt), method=VelocityNet.velocity)
+            return x + dt * v, None
+
+        x, _ = jax.lax.scan(euler, x, jp.arange(self.cfg.steps))
+        return x

@@ -1,0 +1,174 @@
+"""Recurrent PPO as one jitted update per iteration (PureJaxRL-style), flax + optax.
+
+The environment is any pair of pure batched functions
+    reset(key) -> (env_state, obs)
+    step(env_state, action, key) -> (env_state, obs, reward, done)   # resets finished envs itself
+so PPO knows nothing of MuJoCo, base policies or files. The residual env (frx.rl.residual_env)
+folds the frozen base policy into `step`; PPO only ever sees the residual action.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jp
+import optax
+
+from frx.rl.gae import gae
+from frx.rl.networks import ActorCritic, is_actor_param
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = 128
+    rollout_len: int = 64
+    epochs: int = 4
+    minibatches: int = 4
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    lr: float = 3e-4
+    max_grad_norm: float = 0.5
+
+
+class Env(NamedTuple):
+    reset: Callable[[jax.Array], tuple[Any, Any]]
+    step: Callable[[Any, jax.Array, jax.Array], tuple[Any, Any, jax.Array, jax.Array]]
+
+
+class TrainState(NamedTuple):
+    params: Any
+    env_state: Any
+    obs: Any
+    carry: Any
+    start: jax.Array  # [B] the next step begins an episode (LSTM carry is zeroed there)
+    key: jax.Array
+    ep_return: jax.Array  # [B] running return of the current episode
+
+
+class Transition(NamedTuple):
+    obs: Any
+    start: jax.Array
+    action: jax.Array
+    logp: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+
+
+def gaussian_logp(x, mean, log_std):
+    return jp.sum(-0.5 * ((x - mean) / jp.exp(log_std)) ** 2 - log_std - 0.5 * jp.log(2 * jp.pi), -1)
+
+
+def gaussian_entropy(log_std):
+    return jp.sum(log_std + 0.5 * jp.log(2 * jp.pi * jp.e), -1)
+
+
+def ppo_loss(params, net: ActorCritic, carry, batch: Transition, adv, ret, cfg: PPOConfig,
+             critic_only: jax.Array):
+    """Clipped PPO loss; in the critic-only warm-up just the value loss (traced flag)."""
+    mean, log_std, value, _ = net.apply(params, carry, batch.obs, batch.start)
+    v_loss = 0.5 * jp.mean((value - ret) ** 2)
+    logp = gaussian_logp(batch.action, mean, log_std)
+    ratio = jp.exp(logp - batch.logp)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg = -jp.mean(jp.minimum(ratio * adv, jp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv))
+    ent = jp.mean(gaussian_entropy(log_std))
+    loss = jp.where(critic_only, cfg.vf_coef * v_loss, pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent)
+    return loss, {"v_loss": v_loss, "pg_loss": pg, "entropy": ent,
+                  "approx_kl": jp.mean(batch.logp - logp)}
+
+
+def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+
+
+def freeze_actor(updates, critic_only: jax.Array):
+    """The actor must come out of the warm-up bit for bit unchanged: its updates are dropped."""
+    return jax.tree_util.tree_map_with_path(
+        lambda p, u: jp.where(critic_only, jp.zeros_like(u), u) if is_actor_param(p) else u, updates)
+
+
+def _strong(tree):
+    """Drop weak types so the state a step returns has exactly the avals it was given
+    (otherwise the second call of `update` silently recompiles the whole program)."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jp.asarray(x).dtype), tree)
+
+
+def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig) -> TrainState:
+    k_env, k_net, k_next = jax.random.split(key, 3)
+    env_state, obs = env.reset(k_env)
+    carry = net.initial_carry(cfg.num_envs)
+    start = jp.ones((cfg.num_envs,), bool)
+    params = net.init(k_net, carry, jax.tree.map(lambda x: x[None], obs), start[None])
+    return _strong(TrainState(params, env_state, obs, carry, start, k_next, jp.zeros(cfg.num_envs)))
+
+
+def make_update(env: Env, net: ActorCritic, cfg: PPOConfig):
+    """One PPO iteration: rollout, GAE, epochs x minibatches, as one jitted program.
+
+    `update(ts, opt_state, critic_only)`: in the critic-only warm-up the env executes the base
+    action only (residual = 0), only the value loss is used and the actor is not updated. The
+    flag is traced, so warm-up and joint training share one compiled program.
+    Returns (update, optimizer); the caller owns the optimizer state (`optimizer.init`)."""
+    tx = make_optimizer(cfg)
+
+    def policy_step(critic_only, ts: TrainState, _):
+        key, k_act, k_env = jax.random.split(ts.key, 3)
+        mean, log_std, value, carry = net.apply(
+            ts.params, ts.carry, jax.tree.map(lambda x: x[None], ts.obs), ts.start[None])
+        mean, log_std, value = mean[0], log_std[0], value[0]
+        action = mean + jp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+        action = jp.where(critic_only, jp.zeros_like(action), action)
+        logp = gaussian_logp(action, mean, log_std)
+        env_state, obs, reward, done = env.step(ts.env_state, action, k_env)
+        ep_ret = ts.ep_return + reward
+        tr = Transition(ts.obs, ts.start, action, logp, value, reward, done)
+        stats = (done, jp.where(done, ep_ret, 0.0))
+        ts = ts._replace(env_state=env_state, obs=obs, carry=carry, start=done, key=key,
+                         ep_return=jp.where(done, 0.0, ep_ret))
+        return ts, (tr, stats)
+
+    def update(ts: TrainState, opt_state, critic_only) -> tuple[TrainState, Any, dict]:
+        critic_only = jp.asarray(critic_only)
+        ts_in, carry0 = ts, ts.carry
+        ts, (traj, (dones, returns)) = jax.lax.scan(
+            lambda t, x: policy_step(critic_only, t, x), ts, None, length=cfg.rollout_len)
+        _, _, last_value, _ = net.apply(ts.params, ts.carry, jax.tree.map(lambda x: x[None], ts.obs),
+                                        ts.start[None])
+        adv, ret = gae(traj.reward, traj.value, traj.done, last_value[0], cfg.gamma, cfg.lam)
+
+        def epoch(carry, key):
+            params, opt_state = carry
+            perm = jax.random.permutation(key, cfg.num_envs).reshape(cfg.minibatches, -1)
+
+            def minibatch(carry, idx):
+                params, opt_state = carry
+                take = lambda x: jp.take(x, idx, axis=1)  # noqa: E731  [T, B, ...] -> [T, mb]
+                c0 = jax.tree.map(lambda x: x[idx], carry0)
+                grads, info = jax.grad(ppo_loss, has_aux=True)(
+                    params, net, c0, jax.tree.map(take, traj), take(adv), take(ret), cfg, critic_only)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                updates = freeze_actor(updates, critic_only)
+                return (optax.apply_updates(params, updates), opt_state), info
+
+            (params, opt_state), info = jax.lax.scan(minibatch, (params, opt_state), perm)
+            return (params, opt_state), info
+
+        key, k_ep = jax.random.split(ts.key)
+        (params, opt_state), info = jax.lax.scan(epoch, (ts.params, opt_state),
+                                                 jax.random.split(k_ep, cfg.epochs))
+        n_done = jp.sum(dones)
+        metrics = {k: jp.mean(v) for k, v in info.items()}
+        metrics.update(episodes=n_done, mean_return=jp.sum(returns) / jp.maximum(n_done, 1),
+                       mean_reward=jp.mean(traj.reward))
+        out = ts._replace(params=params, key=key)
+        out = jax.tree.map(lambda new, old: jax.lax.convert_element_type(new, old.dtype), out, ts_in)
+        return out, opt_state, metrics
+
+    return jax.jit(update), tx

@@ -1,0 +1,144 @@
+"""evaluate: success rates of base and base + residual at every granularity (paper Table II).
+
+One episode per env from oracle start states (the expert's phase start banks) or from reset,
+run until every env is done (a while_loop, so one compiled program serves all granularities);
+the per-phase policies are chained by the env's current phase. E episodes x S seeds.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from frx.policies import base as base_lib
+from frx.policies.encoder import frozen_wrist_features
+from frx.rl.networks import ActorCritic
+from frx.rl.residual_env import PhaseStarts, base_obs
+from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
+
+GRANULARITIES = {"grasp": (GRASP, GRASP), "insert": (INSERT, INSERT), "rotate": (ROTATE, ROTATE),
+                 "grasp_insert": (GRASP, INSERT), "insert_rotate": (INSERT, ROTATE),
+                 "full": (GRASP, ROTATE)}
+EVAL_SEED_OFFSET = 1_000_003  # evaluation keys never coincide with training seeds
+
+
+class Method(NamedTuple):
+    """Per-phase base params (3) and optional per-phase residual params (3 or None)."""
+
+    base_params: tuple
+    residual_params: tuple | None
+    trunk_params: tuple | None
+
+
+class _Switched:
+    """A chunk sampler that uses the current phase's base policy (BasePolicy protocol)."""
+
+    def __init__(self, policy):
+        self.policy, self.horizon, self.action_dim = policy, policy.horizon, policy.action_dim
+
+    def sample_chunk(self, params_per_phase, obs, key):
+        chunks = jp.stack([self.policy.sample_chunk(p, obs, key) for p in params_per_phase])
+        return jp.take_along_axis(chunks, obs["phase"][None, :, None, None], 0)[0]
+
+
+def make_rollout(task: WrenchTask, policy, net: ActorCritic | None, alpha: float, n: int):
+    switched = _Switched(policy)
+    images = jax.vmap(task.images)
+    max_steps = sum(task.config.horizons)
+
+    def control(method: Method, es, chunk, carries, prev_phase, key):
+        imgs = images(es)
+        obs = dict(base_obs(task, es, imgs), phase=es.phase)
+        action, chunk = base_lib.act(switched, method.base_params, obs, es.phase, chunk, key)
+        if net is None or method.residual_params is None:
+            return action, chunk, carries
+        res, new_carries = [], []
+        for k in range(3):
+            o = {"wrist_feat": frozen_wrist_features(method.trunk_params[k], imgs["wrist"]),
+                 "proprio": obs["proprio"], "base_action": action}
+            start = (es.phase == k) & (prev_phase != k)
+            mean, _, _, c = net.apply(method.residual_params[k], carries[k],
+                                      jax.tree.map(lambda x: x[None], o), start[None])
+            res.append(mean[0])
+            new_carries.append(c)
+        res = jp.take_along_axis(jp.stack(res), es.phase[None, :, None], 0)[0]
+        return action + alpha * res, chunk, tuple(new_carries)
+
+    @jax.jit
+    def rollout(method: Method, start_state, key):
+        carries = tuple(net.initial_carry(n) for _ in range(3)) if net is not None else ()
+        chunk = base_lib.initial_state(switched, n)
+
+        def cond(c):
+            es, *_, t = c
+            return jp.any(~es.done) & (t < max_steps)
+
+        def body(c):
+            es, chunk, carries, prev, key, t = c
+            key, k = jax.random.split(key)
+            action, chunk, carries = control(method, es, chunk, carries, prev, k)
+            nxt = task.batched.step_batch(es, action)
+            return nxt, chunk, carries, es.phase, key, t + 1
+
+        init = (start_state, chunk, carries, jp.full((n,), -1, jp.int32), key, 0)
+        final = jax.lax.while_loop(cond, body, init)[0]
+        return final.success, final.phase, final.nan_resets
+
+    return rollout
+
+
+def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granularities: list[str],
+             episodes: int, seeds: int) -> dict:
+    out = {}
+    for name in granularities:
+        first, last = GRANULARITIES[name]
+        starts = PhaseStarts(task, first, banks.get(first))
+        rates = []
+        for s in range(seeds):
+            key = jax.random.PRNGKey(EVAL_SEED_OFFSET + s)
+            k_start, k_roll = jax.random.split(key)
+            st = starts.sample(k_start, episodes).replace(final_phase=jp.full((episodes,), last, jp.int32))
+            success, _, _ = rollout(method, st, k_roll)
+            rates.append(float(np.mean(np.asarray(success))))
+        out[name] = [float(np.mean(rates)), float(np.std(rates)), rates]
+    return out
+
+
+def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int) -> str:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "metrics.json").write_text(json.dumps(
+        {"episodes_per_seed": episodes, "seeds": seeds, "success": results}, indent=2))
+    cols = list(GRANULARITIES)
+    lines = ["| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for m, r in results.items():
+        cells = [f"{100 * r[c][0]:.1f} ± {100 * r[c][1]:.1f}" if c in r else "-" for c in cols]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    table = "\n".join(lines) + f"\n\n{episodes} episodes x {seeds} seeds; success in %.\n"
+    (out_dir / "table.md").write_text(table)
+    return table
+
+
+def residual_net(lstm=(256, 256), mlp=(512, 256, 128)) -> ActorCritic:
+    from frx.policies.encoder import ResidualTorso
+
+    return ActorCritic(7, torso=ResidualTorso, lstm_sizes=tuple(lstm), mlp_sizes=tuple(mlp))
+
+
+def residual_params_like(task: WrenchTask, net: ActorCritic):
+    """A parameter tree of the residual's structure, to restore checkpoints onto."""
+    h, w = task.camera_config.height // 8, task.camera_config.width // 8
+    obs = {"wrist_feat": jp.zeros((1, 1, h, w, 64)), "proprio": jp.zeros((1, 1, 8)),
+           "base_action": jp.zeros((1, 1, 7))}
+    return net.init(jax.random.PRNGKey(0), net.initial_carry(1), obs, jp.ones((1, 1), bool))
+
+
+def banks_from(run_dir: Path) -> dict[int, Any]:
+    from frx.sim import state_io
+
+    d = run_dir / "demos"
+    return {INSERT: state_io.load(d / "start_insert.npz"), ROTATE: state_io.load(d / "start_rotate.npz")}

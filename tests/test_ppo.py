@@ -1,0 +1,125 @@
+"""PPO pieces against references: GAE vs NumPy, LSTM resets, warm-up freezing, and learning."""
+
+import functools
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from frx.rl import ppo
+from frx.rl.gae import gae
+from frx.rl.networks import ActorCritic, MLPTorso, RecurrentNet
+
+
+def _gae_numpy(r, v, d, last, gamma, lam):
+    T, B = r.shape
+    adv = np.zeros((T, B))
+    nxt_adv = np.zeros(B)
+    for t in reversed(range(T)):
+        nxt_v = last if t == T - 1 else v[t + 1]
+        live = 1.0 - d[t]
+        delta = r[t] + gamma * nxt_v * live - v[t]
+        nxt_adv = delta + gamma * lam * live * nxt_adv
+        adv[t] = nxt_adv
+    return adv, adv + v
+
+
+def test_gae_matches_numpy_reference():
+    rng = np.random.default_rng(0)
+    T, B = 37, 5
+    r, v, last = rng.normal(size=(T, B)), rng.normal(size=(T, B)), rng.normal(size=B)
+    d = rng.random((T, B)) < 0.15
+    adv, ret = gae(jp.asarray(r), jp.asarray(v), jp.asarray(d), jp.asarray(last), 0.97, 0.9)
+    ref_adv, ref_ret = _gae_numpy(r, v, d.astype(float), last, 0.97, 0.9)
+    np.testing.assert_allclose(np.asarray(adv), ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ret), ref_ret, rtol=1e-5, atol=1e-5)
+
+
+def test_lstm_state_resets_at_episode_start():
+    net = RecurrentNet(3, torso=functools.partial(MLPTorso, (8,)), lstm_sizes=(16, 16), mlp_sizes=(16,))
+    T, B, k = 10, 2, 6
+    xs = jax.random.normal(jax.random.PRNGKey(0), (T, B, 4))
+    carry = tuple((jp.ones((B, 16)), jp.ones((B, 16))) for _ in range(2))
+    starts = jp.zeros((T, B), bool).at[k].set(True)
+    params = net.init(jax.random.PRNGKey(1), carry, xs, starts)
+    out, _ = net.apply(params, carry, xs, starts)
+    # A fresh run of the tail from a zero carry must give the same outputs after the boundary.
+    fresh, _ = net.apply(params, carry, xs[k:], jp.ones((T - k, B), bool).at[1:].set(False))
+    np.testing.assert_allclose(np.asarray(out[k:]), np.asarray(fresh), atol=1e-6)
+    # ...and the boundary really matters: without it the tail differs.
+    no_reset, _ = net.apply(params, carry, xs, jp.zeros((T, B), bool))
+    assert np.abs(np.asarray(no_reset[k:] - out[k:])).max() > 1e-3
+
+
+# A small continuous-control problem: a 2-D point must reach a random goal in 16 steps.
+# Reward -|x - g| per step; return of doing nothing is about -16 * E|g| ~ -9.
+HORIZON = 16
+
+
+def _reach_env(num_envs: int) -> ppo.Env:
+    def new(key):
+        kg, kx = jax.random.split(key)
+        return {"x": jax.random.uniform(kx, (num_envs, 2), minval=-0.2, maxval=0.2),
+                "g": jax.random.uniform(kg, (num_envs, 2), minval=-1.0, maxval=1.0),
+                "t": jp.zeros(num_envs, jp.int32)}
+
+    obs = lambda s: jp.concatenate([s["x"], s["g"]], -1)  # noqa: E731
+
+    def reset(key):
+        s = new(key)
+        return s, obs(s)
+
+    def step(s, a, key):
+        x = s["x"] + 0.15 * jp.clip(a, -1.0, 1.0)
+        r = -jp.linalg.norm(x - s["g"], axis=-1)
+        t = s["t"] + 1
+        done = t >= HORIZON
+        fresh = new(key)
+        nxt = {"x": jp.where(done[:, None], fresh["x"], x), "g": jp.where(done[:, None], fresh["g"], s["g"]),
+               "t": jp.where(done, 0, t)}
+        return nxt, obs(nxt), r, done
+
+    return ppo.Env(reset, step)
+
+
+def _small_net():
+    return ActorCritic(2, torso=functools.partial(MLPTorso, (64,)), lstm_sizes=(64, 64),
+                       mlp_sizes=(64, 64), init_log_std=-0.7)
+
+
+def test_critic_only_warmup_freezes_actor_and_trains_critic():
+    cfg = ppo.PPOConfig(num_envs=8, rollout_len=16, epochs=2, minibatches=2, lr=1e-3)
+    env, net = _reach_env(cfg.num_envs), _small_net()
+    ts = ppo.init(jax.random.PRNGKey(0), env, net, cfg)
+    update, tx = ppo.make_update(env, net, cfg)
+    before = ts.params
+    opt = tx.init(ts.params)
+    for _ in range(2):
+        ts, opt, _ = update(ts, opt, True)
+    actor_b, actor_a = before["params"]["actor"], ts.params["params"]["actor"]
+    for a, b in zip(jax.tree.leaves(actor_a), jax.tree.leaves(actor_b), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert np.array_equal(np.asarray(before["params"]["log_std"]), np.asarray(ts.params["params"]["log_std"]))
+    diff = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(
+        jax.tree.leaves(ts.params["params"]["critic"]), jax.tree.leaves(before["params"]["critic"]),
+        strict=True)]
+    assert max(diff) > 1e-4
+
+
+def test_ppo_learns_point_reaching():
+    """Stated target: mean episode return >= -4.5 within 60 updates (zero policy: about -9)."""
+    cfg = ppo.PPOConfig(num_envs=64, rollout_len=32, epochs=4, minibatches=4, lr=1e-3, gamma=0.9,
+                        lam=0.9, ent_coef=0.0)
+    env, net = _reach_env(cfg.num_envs), _small_net()
+    ts = ppo.init(jax.random.PRNGKey(0), env, net, cfg)
+    update, tx = ppo.make_update(env, net, cfg)
+    opt = tx.init(ts.params)
+    ts, opt, m0 = update(ts, opt, True)
+    first = float(m0["mean_return"])
+    returns = []
+    for _ in range(60):
+        ts, opt, m = update(ts, opt, False)
+        returns.append(float(m["mean_return"]))
+    best = max(np.mean(returns[i:i + 3]) for i in range(len(returns) - 2))
+    assert first < -7.0, first  # the zero-residual warm-up behaves like the zero policy
+    assert best >= -4.5, returns
