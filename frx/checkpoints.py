@@ -7,6 +7,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -26,4 +28,7 @@ def load(path: Path, like: Any) -> Any:
     path = Path(path).absolute()
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} is missing")
-    return ocp.StandardCheckpointer().restore(path, like)
+    tree = ocp.StandardCheckpointer().restore(path, like)
+    # Orbax hands back arrays committed to a device; jit outputs are uncommitted, and jit keys
+    # its cache on that, so a restored tree would make the first reuse of a program recompile.
+    return jax.tree.map(lambda a: jax.numpy.asarray(np.asarray(a)), tree)

@@ -193,7 +193,7 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     r = cfg.residual
     out = run_dir / "residual" / str(cfg.reward) / f"phase_{k + 1}"
     m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),
-                  int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg))
+                  int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size))
     typer.echo(f"train-residual phase {k + 1} -> {out}: {m['samples']} samples, "
                f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
 
@@ -243,6 +243,12 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
 def main() -> None:
     # MJX prints a note about optional Warp backends at import; keep stdout for our output.
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    import jax
+
+    # Persist compilations across stages and runs: each stage re-traces the same MJX programs.
+    jax.config.update("jax_compilation_cache_dir", os.environ.get(
+        "JAX_COMPILATION_CACHE_DIR", os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     try:
         app()
     except KeyboardInterrupt:

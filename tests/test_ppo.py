@@ -65,7 +65,7 @@ def _reach_env(num_envs: int) -> ppo.Env:
 
     obs = lambda s: jp.concatenate([s["x"], s["g"]], -1)  # noqa: E731
 
-    def reset(key):
+    def reset(key, ctx):
         s = new(key)
         return s, obs(s)
 

@@ -13,6 +13,7 @@ base:
   steps: 3000
   batch: 256
 residual:
+  bank_size: 4096          # start states per phase (resampled to this size)
   warmup_iters: 10
   iters: 75           # 75 x 512 envs x 64 steps = 2.5M samples >= the paper's 300 x 128 envs
 ppo:

@@ -16,6 +16,7 @@ base:
   depth: 1
   flow_steps: 2
 residual:
+  bank_size: 4          # start states per phase (resampled to this size)
   warmup_iters: 1
   iters: 1
   lstm: [8, 8]

@@ -1,7 +1,7 @@
 """Recurrent PPO as one jitted update per iteration (PureJaxRL-style), flax + optax.
 
 The environment is any pair of pure batched functions
-    reset(key) -> (env_state, obs)
+    reset(key, ctx) -> (env_state, obs)      # ctx: env data passed as an argument (may be None)
     step(env_state, action, key) -> (env_state, obs, reward, done)   # resets finished envs itself
 so PPO knows nothing of MuJoCo, base policies or files. The residual env (frx.rl.residual_env)
 folds the frozen base policy into `step`; PPO only ever sees the residual action.
@@ -37,7 +37,7 @@ class PPOConfig:
 
 
 class Env(NamedTuple):
-    reset: Callable[[jax.Array], tuple[Any, Any]]
+    reset: Callable[[jax.Array, Any], tuple[Any, Any]]
     step: Callable[[Any, jax.Array, jax.Array], tuple[Any, Any, jax.Array, jax.Array]]
 
 
@@ -100,9 +100,9 @@ def _strong(tree):
     return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jp.asarray(x).dtype), tree)
 
 
-def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig) -> TrainState:
+def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = None) -> TrainState:
     k_env, k_net, k_next = jax.random.split(key, 3)
-    env_state, obs = env.reset(k_env)
+    env_state, obs = jax.jit(env.reset)(k_env, ctx)
     carry = net.initial_carry(cfg.num_envs)
     start = jp.ones((cfg.num_envs,), bool)
     params = net.init(k_net, carry, jax.tree.map(lambda x: x[None], obs), start[None])

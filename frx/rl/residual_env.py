@@ -3,9 +3,14 @@
 From PPO's side this is an ordinary env: it takes the residual action and returns the
 residual's observation, the reward and done. Inside, each step
   a = base_action + alpha * residual  ->  task step  ->  reward = beta_k(s') * shaping(s')
-and finished envs restart from the phase's start bank (or from reset for GRASP). The base
-policy re-plans its chunk itself (frx.policies.base.act). `shaping` is the foresight hook:
-constant 1 for the baseline, the next phase's predictor for foresight (next issue).
+and finished envs restart from the phase's start bank. The base policy re-plans its chunk
+itself (frx.policies.base.act). `shaping` is the foresight hook: constant 1 for the baseline,
+the next phase's predictor for foresight (next issue).
+
+The frozen parameters and the start bank travel in the env state (`ResidualContext`) rather
+than being closed over: closed-over arrays become constants of the compiled program, so each
+phase would compile its own; as arguments, all three phases share one program (and the
+persistent compilation cache serves the second and third).
 """
 
 from __future__ import annotations
@@ -15,65 +20,74 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jp
+import numpy as np
 
 from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.ppo import Env
 from frx.sim import state_io
-from frx.sim.wrench_task import GRASP, EnvState, WrenchTask
+from frx.sim.wrench_task import EnvState, WrenchTask
+
+
+class ResidualContext(NamedTuple):
+    base_params: Any
+    trunk_params: Any
+    bank: dict  # start states of the phase, leading axis = bank entry
+    phase: jax.Array  # int32, 0-based
 
 
 class ResidualEnvState(NamedTuple):
     task: EnvState
     chunk: base_lib.ChunkState
     base_action: jax.Array  # [B, 7] the base's action for the current observation
-    key: jax.Array
+    ctx: ResidualContext
 
 
 def base_obs(task: WrenchTask, state: EnvState, imgs: dict) -> dict:
     return {"third": imgs["third"], "wrist": imgs["wrist"], "proprio": jax.vmap(task.proprio)(state)}
 
 
-class PhaseStarts:
-    """Where a phase's episodes begin: fresh resets (GRASP) or a bank of saved states."""
-
-    def __init__(self, task: WrenchTask, phase: int, bank: dict | None):
-        self.task, self.phase = task, phase
-        self.bank = None if bank is None else {k: jp.asarray(v) for k, v in bank.items()}
-        if phase != GRASP and self.bank is None:
-            raise ValueError("phases after GRASP start from a bank of states")
-
-    def sample(self, key: jax.Array, n: int) -> EnvState:
-        k_idx, k_reset = jax.random.split(key)
-        keys = jax.random.split(k_reset, n)
-        fresh = jax.vmap(self.task.reset)(keys)
-        if self.bank is not None:
-            m = self.bank["variant"].shape[0]
-            idx = jax.random.randint(k_idx, (n,), 0, m)
-            rows = jax.tree.map(lambda x: x[idx], self.bank)
-            fresh = jax.vmap(lambda r, t: state_io.from_arrays(self.task, r, t))(rows, fresh)
-            fresh = fresh.replace(key=keys, done=jp.zeros(n, bool), success=jp.zeros(n, bool),
-                                  phase_step=jp.zeros(n, jp.int32), nan_resets=jp.zeros(n, jp.int32))
-        return fresh.replace(final_phase=jp.full((n,), self.phase, jp.int32))
+def reset_bank(task: WrenchTask, key: jax.Array, size: int) -> dict[str, np.ndarray]:
+    """GRASP's start states: a bank of fresh resets (so every phase starts from a bank)."""
+    return state_io.to_arrays(task.batched.reset(jax.random.split(key, size)))
 
 
-def make_env(task: WrenchTask, policy: base_lib.BasePolicy, base_params: Any, trunk_params: Any,
-             starts: PhaseStarts, num_envs: int, alpha: float,
+def fixed_size_bank(bank: dict[str, np.ndarray], size: int, seed: int) -> dict[str, np.ndarray]:
+    """Resample a bank to `size` entries, so banks of every phase have the same shapes."""
+    n = bank["variant"].shape[0]
+    idx = np.random.default_rng(seed).choice(n, size, replace=n < size)
+    return {k: v[idx] for k, v in bank.items()}
+
+
+def sample_starts(task: WrenchTask, bank: dict, phase: jax.Array, key: jax.Array, n: int) -> EnvState:
+    """n episode starts drawn from a bank, as fresh episodes of `phase` only (jit-able)."""
+    k_idx, k_tmpl = jax.random.split(key)
+    keys = jax.random.split(k_tmpl, n)
+    template = jax.vmap(task.reset)(keys)
+    idx = jax.random.randint(k_idx, (n,), 0, bank["variant"].shape[0])
+    rows = jax.tree.map(lambda x: x[idx], bank)
+    s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, template)
+    return s.replace(key=keys, done=jp.zeros(n, bool), success=jp.zeros(n, bool),
+                     phase_step=jp.zeros(n, jp.int32), nan_resets=jp.zeros(n, jp.int32),
+                     diverged=jp.zeros(n, bool), final_phase=jp.full((n,), phase, jp.int32))
+
+
+def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha: float,
              shaping: Callable[[EnvState, dict], jax.Array] | None = None) -> Env:
     images = jax.vmap(task.images)
 
-    def observe(es: EnvState, chunk, key):
+    def observe(ctx: ResidualContext, es: EnvState, chunk, key):
         imgs = images(es)
-        action, chunk = base_lib.act(policy, base_params, base_obs(task, es, imgs), es.phase, chunk, key)
-        obs = {"wrist_feat": frozen_wrist_features(trunk_params, imgs["wrist"]),
+        action, chunk = base_lib.act(policy, ctx.base_params, base_obs(task, es, imgs), es.phase, chunk, key)
+        obs = {"wrist_feat": frozen_wrist_features(ctx.trunk_params, imgs["wrist"]),
                "proprio": jax.vmap(task.proprio)(es), "base_action": action}
         return obs, action, chunk
 
-    def reset(key):
-        k_s, k_b, k_next = jax.random.split(key, 3)
-        es = starts.sample(k_s, num_envs)
-        obs, action, chunk = observe(es, base_lib.initial_state(policy, num_envs), k_b)
-        return ResidualEnvState(es, chunk, action, k_next), obs
+    def reset(key, ctx: ResidualContext):
+        k_s, k_b = jax.random.split(key)
+        es = sample_starts(task, ctx.bank, ctx.phase, k_s, num_envs)
+        obs, action, chunk = observe(ctx, es, base_lib.initial_state(policy, num_envs), k_b)
+        return ResidualEnvState(es, chunk, action, ctx), obs
 
     def step(s: ResidualEnvState, residual: jax.Array, key: jax.Array):
         k_s, k_b = jax.random.split(key)
@@ -83,12 +97,12 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, base_params: Any, tr
         if shaping is not None:
             beta = beta * shaping(nxt, images(nxt))
         done = nxt.done
-        fresh = starts.sample(k_s, num_envs)
+        fresh = sample_starts(task, s.ctx.bank, s.ctx.phase, k_s, num_envs)
         es = jax.tree.map(lambda a, b: jp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
                           fresh, nxt)
         # A restarted env gets a fresh chunk (the phase check alone would miss GRASP -> GRASP).
         chunk = s.chunk._replace(index=jp.where(done, policy.horizon, s.chunk.index))
-        obs, base_action, chunk = observe(es, chunk, k_b)
-        return ResidualEnvState(es, chunk, base_action, s.key), obs, beta, done
+        obs, base_action, chunk = observe(s.ctx, es, chunk, k_b)
+        return ResidualEnvState(es, chunk, base_action, s.ctx), obs, beta, done
 
     return Env(reset, step)

@@ -7,6 +7,7 @@ the per-phase policies are chained by the env's current phase. E episodes x S se
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -18,7 +19,7 @@ import numpy as np
 from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.networks import ActorCritic
-from frx.rl.residual_env import PhaseStarts, base_obs
+from frx.rl.residual_env import base_obs, sample_starts
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 
 GRANULARITIES = {"grasp": (GRASP, GRASP), "insert": (INSERT, INSERT), "rotate": (ROTATE, ROTATE),
@@ -92,17 +93,26 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic | None, alpha: float
     return rollout
 
 
+@functools.cache
+def _sample(task: WrenchTask, n: int):
+    return jax.jit(lambda bank, phase, key: sample_starts(task, bank, phase, key, n))
+
+
 def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granularities: list[str],
              episodes: int, seeds: int) -> dict:
     out = {}
     for name in granularities:
         first, last = GRANULARITIES[name]
-        starts = PhaseStarts(task, first, banks.get(first))
         rates = []
         for s in range(seeds):
             key = jax.random.PRNGKey(EVAL_SEED_OFFSET + s)
             k_start, k_roll = jax.random.split(key)
-            st = starts.sample(k_start, episodes).replace(final_phase=jp.full((episodes,), last, jp.int32))
+            if first == GRASP:  # from reset, with evaluation-only keys
+                st = task.batched.reset(jax.random.split(k_start, episodes))
+            else:  # oracle init: the expert's own states at the boundary
+                bank = {k: jp.asarray(v) for k, v in banks[first].items()}
+                st = _sample(task, episodes)(bank, jp.asarray(first), k_start)
+            st = st.replace(final_phase=jp.full((episodes,), last, jp.int32))
             success, _, _ = rollout(method, st, k_roll)
             rates.append(float(np.mean(np.asarray(success))))
         out[name] = [float(np.mean(rates)), float(np.std(rates)), rates]
@@ -134,7 +144,7 @@ def residual_params_like(task: WrenchTask, net: ActorCritic):
     h, w = task.camera_config.height // 8, task.camera_config.width // 8
     obs = {"wrist_feat": jp.zeros((1, 1, h, w, 64)), "proprio": jp.zeros((1, 1, 8)),
            "base_action": jp.zeros((1, 1, 7))}
-    return net.init(jax.random.PRNGKey(0), net.initial_carry(1), obs, jp.ones((1, 1), bool))
+    return jax.eval_shape(net.init, jax.random.PRNGKey(0), net.initial_carry(1), obs, jp.ones((1, 1), bool))
 
 
 def banks_from(run_dir: Path) -> dict[int, Any]:

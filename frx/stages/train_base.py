@@ -65,13 +65,14 @@ def render_batch(task: WrenchTask, template: EnvState, arrays: dict, t: jax.Arra
     return jax.vmap(one)(template, t, ep)
 
 
-def chunk_targets(arrays: dict, t: jax.Array, ep: jax.Array, horizon: int, which: int | str):
+def chunk_targets(arrays: dict, t: jax.Array, ep: jax.Array, horizon: int, phase: jax.Array):
+    """Action chunks from (t, ep) on, masked past the episode's end and, for a per-phase policy
+    (phase >= 0; the end-to-end one passes -1), past the end of the phase."""
     T = arrays["phase"].shape[0]
     ts = jp.clip(t[:, None] + jp.arange(horizon)[None, :], 0, T - 1)
     acts = arrays["action"][ts, ep[:, None]]
     ok = arrays["valid"][ts, ep[:, None]] & (t[:, None] + jp.arange(horizon)[None, :] < T)
-    if which != E2E:
-        ok = ok & (arrays["phase"][ts, ep[:, None]] == which)
+    ok = ok & ((phase < 0) | (arrays["phase"][ts, ep[:, None]] == phase))
     return jp.clip(acts, -1.0, 1.0), ok.astype(jp.float32)
 
 
@@ -81,20 +82,27 @@ def train_one(task: WrenchTask, demos: dict, which: int | str, flow: FlowConfig,
     arrays, pairs = demo_arrays(demos, which)
     if len(pairs) == 0:
         raise ValueError(f"no demonstration steps for base policy {which!r}")
-    pairs_dev = jp.asarray(pairs)
+    # Padded to a fixed length (all steps of all demos) so every policy has the same shapes.
+    n_pairs = jp.asarray(len(pairs), jp.int32)
+    pad = np.zeros((arrays["phase"].size, 2), np.int32)
+    pad[:len(pairs)] = pairs
+    pairs_dev = jp.asarray(pad)
+    phase_id = jp.asarray(-1 if which == E2E else which, jp.int32)
     template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
     key = jax.random.PRNGKey(seed)
-    first = pairs_dev[jp.arange(batch) % pairs_dev.shape[0]]
-    params = policy.init(key, render_batch(task, template, arrays, first[:, 0], first[:, 1]))
+    first = pairs_dev[jp.arange(batch) % len(pairs)]
+    obs0 = jax.jit(render_batch, static_argnums=0)(task, template, arrays, first[:, 0], first[:, 1])
+    params = jax.jit(policy.init)(key, obs0)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(optax.cosine_decay_schedule(lr, steps)))
     opt_state = opt.init(params)
 
+    # Demo arrays are arguments, not closed-over constants: the four policies share one program.
     @jax.jit
-    def step(params, opt_state, key):
+    def step(params, opt_state, key, arrays, pairs_dev, n_pairs, phase_id, template):
         k_idx, k_loss = jax.random.split(key)
-        sel = pairs_dev[jax.random.randint(k_idx, (batch,), 0, pairs_dev.shape[0])]
+        sel = pairs_dev[jax.random.randint(k_idx, (batch,), 0, n_pairs)]
         obs = render_batch(task, template, arrays, sel[:, 0], sel[:, 1])
-        acts, mask = chunk_targets(arrays, sel[:, 0], sel[:, 1], flow.horizon, which)
+        acts, mask = chunk_targets(arrays, sel[:, 0], sel[:, 1], flow.horizon, phase_id)
         loss, grads = jax.value_and_grad(policy.loss)(params, obs, acts, mask, k_loss)
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
@@ -103,7 +111,7 @@ def train_one(task: WrenchTask, demos: dict, which: int | str, flow: FlowConfig,
     bar = tqdm(range(steps), desc=f"train-base {which}", unit="step")
     for i in bar:
         key, k = jax.random.split(key)
-        params, opt_state, loss = step(params, opt_state, k)
+        params, opt_state, loss = step(params, opt_state, k, arrays, pairs_dev, n_pairs, phase_id, template)
         if i % 50 == 0 or i == steps - 1:
             losses.append((i, float(loss)))
             bar.set_postfix(loss=f"{float(loss):.4f}")
@@ -118,10 +126,8 @@ def train_one(task: WrenchTask, demos: dict, which: int | str, flow: FlowConfig,
 def load_policy(task: WrenchTask, flow: FlowConfig, path: Path):
     """(policy, params) of a trained base, restored onto the structure of a fresh init."""
     policy = make_policy(flow)
-    template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), 1))
     hw = (1, task.camera_config.height, task.camera_config.width, 3)
-    obs = {"third": jp.zeros(hw, jp.uint8), "wrist": jp.zeros(hw, jp.uint8),
-           "proprio": jax.vmap(task.proprio)(template)}
-    params = policy.init(jax.random.PRNGKey(0), obs)
-    return policy, checkpoints.load(path / "params", params)
+    obs = {"third": jp.zeros(hw, jp.uint8), "wrist": jp.zeros(hw, jp.uint8), "proprio": jp.zeros((1, 8))}
+    like = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
+    return policy, checkpoints.load(path / "params", like)
 

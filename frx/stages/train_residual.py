@@ -12,13 +12,14 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jp
 import numpy as np
 from tqdm import tqdm
 
 from frx import checkpoints
 from frx.policies.encoder import wrist_trunk_params
 from frx.rl import ppo
-from frx.rl.residual_env import PhaseStarts, make_env
+from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env, reset_bank
 from frx.sim.wrench_task import WrenchTask
 from frx.stages.evaluate import residual_net
 from frx.stages.train_base import load_policy
@@ -26,14 +27,17 @@ from frx.stages.train_base import load_policy
 
 def run(task: WrenchTask, base_dir: Path, bank: dict | None, phase: int, out_dir: Path, flow,
         ppo_cfg: ppo.PPOConfig, warmup_iters: int, iters: int, alpha: float, seed: int,
-        net_sizes: dict, shaping=None) -> dict:
+        net_sizes: dict, bank_size: int, shaping=None) -> dict:
+    """`bank` None means GRASP: its start states are a bank of `bank_size` fresh resets."""
     out_dir.mkdir(parents=True, exist_ok=True)
     policy, base_params = load_policy(task, flow, base_dir)
-    trunk = wrist_trunk_params(base_params)
-    env = make_env(task, policy, base_params, trunk, PhaseStarts(task, phase, bank), ppo_cfg.num_envs,
-                   alpha, shaping)
+    if bank is None:
+        bank = reset_bank(task, jax.random.PRNGKey(seed + 7919), bank_size)
+    bank = {k: jp.asarray(v) for k, v in fixed_size_bank(bank, bank_size, seed).items()}
+    ctx = ResidualContext(base_params, wrist_trunk_params(base_params), bank, jp.asarray(phase, jp.int32))
+    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping)
     net = residual_net(**net_sizes)
-    ts = ppo.init(jax.random.PRNGKey(seed), env, net, ppo_cfg)
+    ts = ppo.init(jax.random.PRNGKey(seed), env, net, ppo_cfg, ctx)
     rows, t0 = [], time.time()
     csv = out_dir / "curve.csv"
     csv.write_text("iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s\n")
