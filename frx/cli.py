@@ -202,6 +202,8 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
 def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
     """Success of each method at every granularity: E episodes x S seeds, mean +- std."""
     cfg = _setup(config, ctx.args, debug)
+    import jax
+
     from frx import checkpoints
     from frx.policies.encoder import wrist_trunk_params
     from frx.stages import evaluate as stage
@@ -218,24 +220,26 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     banks = stage.banks_from(run_dir)
     e = cfg.eval
     episodes, seeds = int(e.episodes), int(e.seeds)
-    results = {}
-    plain = stage.make_rollout(task, policy, None, 0.0, episodes)
-    results["base_e2e"] = stage.evaluate(task, plain, stage.Method((bases[3],) * 3, None, None), banks,
-                                         ["full"], episodes, seeds)
-    results["base_chained"] = stage.evaluate(task, plain, stage.Method(tuple(bases[:3]), None, None),
-                                             banks, list(stage.GRANULARITIES), episodes, seeds)
+    net = stage.residual_net(**_net_sizes(cfg))
     res_dirs = [run_dir / "residual" / "constant" / f"phase_{k}" / "params" for k in (1, 2, 3)]
-    if all(p.exists() for p in res_dirs):
-        net = stage.residual_net(**_net_sizes(cfg))
-        like = stage.residual_params_like(task, net)
+    have_residual = all(p.exists() for p in res_dirs)
+    like = stage.residual_params_like(task, net)
+    if have_residual:
         res = tuple(checkpoints.load(p, like) for p in res_dirs)
-        trunks = tuple(wrist_trunk_params(b) for b in bases[:3])
-        rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
-        results["residual"] = stage.evaluate(task, rollout, stage.Method(tuple(bases[:3]), res, trunks),
-                                             banks, list(stage.GRANULARITIES), episodes, seeds)
     else:
         typer.echo("evaluate: no constant-reward residuals yet (train-residual --phase 1..3); "
                    "evaluating the bases only")
+        res = (jax.tree.map(lambda x: jax.numpy.zeros(x.shape, x.dtype), like),) * 3
+    trunks = tuple(wrist_trunk_params(b) for b in bases[:3])
+    rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
+    on, off = jax.numpy.asarray(True), jax.numpy.asarray(False)
+    methods = {"base_e2e": (stage.Method((bases[3],) * 3, res, (wrist_trunk_params(bases[3]),) * 3, off),
+                            ["full"]),
+               "base_chained": (stage.Method(tuple(bases[:3]), res, trunks, off), list(stage.GRANULARITIES))}
+    if have_residual:
+        methods["residual"] = (stage.Method(tuple(bases[:3]), res, trunks, on), list(stage.GRANULARITIES))
+    results = {name: stage.evaluate(task, rollout, method, banks, grans, episodes, seeds)
+               for name, (method, grans) in methods.items()}
     table = stage.write(results, run_dir / "eval", episodes, seeds)
     typer.echo(table)
 

@@ -1,10 +1,7 @@
-"""The CLI as a user runs it: config errors, and collect-demos at smoke scale."""
+"""The CLI as a user runs it: config errors fail early with one line."""
 
-import json
 import subprocess
 import sys
-
-import numpy as np
 
 
 def _frx(*args):
@@ -21,18 +18,3 @@ def test_bad_values_fail_early_with_one_line(tmp_path):
         err = [line for line in r.stderr.splitlines() if line.startswith("frx: error")]
         assert len(err) == 1 and needle in err[0], r.stderr
         assert "Traceback" not in r.stderr
-
-
-def test_collect_demos_smoke(tmp_path):
-    r = _frx("collect-demos", "scale=smoke", f"run_dir={tmp_path}")
-    assert r.returncode == 0, r.stderr
-    out = tmp_path / "demos"
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["episodes"] == 2 and 0.0 <= m["full"] <= 1.0
-    with np.load(out / "demos.npz") as z:
-        assert z["action"].shape == (560, 2, 7)
-        assert np.isfinite(z["action"]).all()
-        assert z["qpos"].shape[:2] == (560, 2)
-    for bank in ("start_insert.npz", "start_rotate.npz"):
-        assert (out / bank).exists()
-    assert "scale_name: smoke" in (out / "config.yaml").read_text()

@@ -2,8 +2,14 @@
 # Tiny counts for the CPU test suite: same code paths, small batches.
 scale_name: smoke
 demos:
-  episodes: 2
-  batch: 2
+  episodes: 4
+  batch: 4
+# Shorter phases and tiny frames: the expert still finishes (it needs ~50/30/40 steps).
+task:
+  horizons: [80, 60, 60]
+camera:
+  height: 16
+  width: 16
 bench:
   batch_sizes: [2, 4]
   steps: 3

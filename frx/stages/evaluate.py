@@ -29,11 +29,15 @@ EVAL_SEED_OFFSET = 1_000_003  # evaluation keys never coincide with training see
 
 
 class Method(NamedTuple):
-    """Per-phase base params (3) and optional per-phase residual params (3 or None)."""
+    """Per-phase base params (3), per-phase residual params (3) and whether to add the residual.
+
+    Base-only methods still carry residual params of the right structure (unused: the action
+    is exactly the base's), so every method runs in the same compiled program."""
 
     base_params: tuple
-    residual_params: tuple | None
-    trunk_params: tuple | None
+    residual_params: tuple
+    trunk_params: tuple
+    use_residual: jax.Array  # bool
 
 
 class _Switched:
@@ -47,7 +51,7 @@ class _Switched:
         return jp.take_along_axis(chunks, obs["phase"][None, :, None, None], 0)[0]
 
 
-def make_rollout(task: WrenchTask, policy, net: ActorCritic | None, alpha: float, n: int):
+def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: int):
     switched = _Switched(policy)
     images = jax.vmap(task.images)
     max_steps = sum(task.config.horizons)
@@ -56,8 +60,6 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic | None, alpha: float
         imgs = images(es)
         obs = dict(base_obs(task, es, imgs), phase=es.phase)
         action, chunk = base_lib.act(switched, method.base_params, obs, es.phase, chunk, key)
-        if net is None or method.residual_params is None:
-            return action, chunk, carries
         res, new_carries = [], []
         for k in range(3):
             o = {"wrist_feat": frozen_wrist_features(method.trunk_params[k], imgs["wrist"]),
@@ -68,11 +70,11 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic | None, alpha: float
             res.append(mean[0])
             new_carries.append(c)
         res = jp.take_along_axis(jp.stack(res), es.phase[None, :, None], 0)[0]
-        return action + alpha * res, chunk, tuple(new_carries)
+        return jp.where(method.use_residual, action + alpha * res, action), chunk, tuple(new_carries)
 
     @jax.jit
     def rollout(method: Method, start_state, key):
-        carries = tuple(net.initial_carry(n) for _ in range(3)) if net is not None else ()
+        carries = tuple(net.initial_carry(n) for _ in range(3))
         chunk = base_lib.initial_state(switched, n)
 
         def cond(c):

@@ -1,0 +1,64 @@
+"""The stages end to end at smoke scale, as a user runs them (same code paths, tiny counts):
+collect-demos -> train-base -> train-residual (phases 1..3, reward=constant) -> evaluate."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def _frx(*args):
+    r = subprocess.run([sys.executable, "-m", "frx.cli", *args, "scale=smoke"], capture_output=True,
+                       text=True)
+    assert r.returncode == 0, f"frx {' '.join(args)} failed:\n{r.stderr[-3000:]}"
+    return r
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("smoke")
+
+
+def test_collect_demos(run_dir):
+    _frx("collect-demos", f"run_dir={run_dir}")
+    out = run_dir / "demos"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["episodes"] == 4 and 0.0 <= m["full"] <= 1.0
+    with np.load(out / "demos.npz") as z:
+        assert z["action"].shape == (200, 4, 7) and np.isfinite(z["action"]).all()
+        assert z["done"].shape == (200, 4)
+    for bank in ("start_insert.npz", "start_rotate.npz"):
+        with np.load(out / bank) as z:
+            assert z["variant"].shape[0] >= 1  # the expert got through at least once
+    assert "scale_name: smoke" in (out / "config.yaml").read_text()
+
+
+def test_train_base(run_dir):
+    _frx("train-base", f"run_dir={run_dir}")
+    for name in ("phase_1", "phase_2", "phase_3", "e2e"):
+        m = json.loads((run_dir / "base" / name / "metrics.json").read_text())
+        assert m["samples"] > 0 and np.isfinite(m["final_loss"])
+        assert (run_dir / "base" / name / "params").is_dir()
+
+
+@pytest.mark.parametrize("phase", [1, 2, 3])
+def test_train_residual(run_dir, phase):
+    _frx("train-residual", "--phase", str(phase), "reward=constant", f"run_dir={run_dir}")
+    out = run_dir / "residual" / "constant" / f"phase_{phase}"
+    rows = (out / "curve.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
+    assert (out / "params").is_dir()
+
+
+def test_evaluate(run_dir):
+    r = _frx("evaluate", f"run_dir={run_dir}")
+    m = json.loads((run_dir / "eval" / "metrics.json").read_text())
+    assert set(m["success"]) == {"base_e2e", "base_chained", "residual"}
+    assert set(m["success"]["base_chained"]) == {"grasp", "insert", "rotate", "grasp_insert",
+                                                  "insert_rotate", "full"}
+    for method in m["success"].values():
+        for mean, std, per_seed in method.values():
+            assert 0.0 <= mean <= 1.0 and std >= 0.0 and len(per_seed) == 1
+    assert "| residual |" in r.stdout
