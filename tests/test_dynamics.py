@@ -63,14 +63,13 @@ def test_same_seed_same_trajectory(task):
 
 
 def test_nan_env_is_reset_and_counted_others_untouched(task):
-    b = task.batched
-    s = b.reset(jax.random.split(jax.random.PRNGKey(2), 3))
-    a = jp.zeros((3, 7)).at[:, 2].set(-0.3)
-    clean = b.step(s, a)
-    poisoned = s.replace(data=s.data.replace(qvel=s.data.qvel.at[1, 0].set(jp.nan)))
-    out = b.step(poisoned, a)
-    assert np.all(np.isfinite(np.asarray(out.data.qpos)))
-    assert np.asarray(out.nan_resets).tolist() == [0, 1, 0]
-    assert bool(out.done[1]) and not bool(out.success[1])
-    for i in (0, 2):
-        np.testing.assert_array_equal(np.asarray(out.data.qpos[i]), np.asarray(clean.data.qpos[i]))
+    # Same compiled 2-env expert program as above; env 1 starts with a NaN velocity.
+    s0, (clean_final, (q_clean, _)) = _rollout(task, seed=4)
+    poisoned = s0.replace(data=s0.data.replace(qvel=s0.data.qvel.at[1, 0].set(jp.nan)))
+    final, (q, _) = _program(task)(poisoned)
+    assert np.all(np.isfinite(np.asarray(q)))
+    assert np.asarray(final.nan_resets).tolist() == [0, 1]
+    assert bool(final.done[1]) and not bool(final.success[1])  # counted as a failed episode
+    # The healthy env is untouched, bit for bit, over all 100 steps.
+    np.testing.assert_array_equal(np.asarray(q[:, 0]), np.asarray(q_clean[:, 0]))
+    assert int(clean_final.nan_resets[1]) == 0

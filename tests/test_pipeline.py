@@ -25,7 +25,9 @@ def test_collect_demos(run_dir):
     _frx("collect-demos", f"run_dir={run_dir}")
     out = run_dir / "demos"
     m = json.loads((out / "metrics.json").read_text())
-    assert m["episodes"] == 4 and 0.0 <= m["full"] <= 1.0
+    # The expert solves episodes of every phase (3 of these 4 all the way: 4/4 grasp, 3/4 insert,
+    # 3/3 rotate measured at smoke horizons; ~94% full over 64 episodes at full horizons).
+    assert m["episodes"] == 4 and m["grasp"] >= 0.75 and m["full"] >= 0.5, m
     with np.load(out / "demos.npz") as z:
         assert z["action"].shape == (200, 4, 7) and np.isfinite(z["action"]).all()
         assert z["done"].shape == (200, 4)
