@@ -18,7 +18,7 @@ test: install
 	$(BIN)/python -m pytest tests
 
 smoke: install
-	$(BIN)/frx collect-demos scale=smoke run_dir=runs/smoke
+	$(MAKE) reproduce SCALE=smoke RUN_DIR=runs/smoke
 
 bench: install
 	$(BIN)/frx bench scale=$(SCALE)
@@ -26,9 +26,12 @@ bench: install
 video: install
 	$(BIN)/frx video scale=$(SCALE) run_dir=$(RUN_DIR)
 
-# So far the pipeline has one stage; later stages are added here as they land.
+# The stages that exist so far, in order (foresight, backward and report come with issue 4).
 reproduce: install
 	$(BIN)/frx collect-demos scale=$(SCALE) run_dir=$(RUN_DIR)
+	$(BIN)/frx train-base scale=$(SCALE) run_dir=$(RUN_DIR)
+	for k in 1 2 3; do $(BIN)/frx train-residual --phase $$k reward=constant scale=$(SCALE) run_dir=$(RUN_DIR) || exit 1; done
+	$(BIN)/frx evaluate scale=$(SCALE) run_dir=$(RUN_DIR)
 
 lint: install
 	$(BIN)/ruff check frx tests

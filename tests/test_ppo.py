@@ -123,3 +123,15 @@ def test_ppo_learns_point_reaching():
     best = max(np.mean(returns[i:i + 3]) for i in range(len(returns) - 2))
     assert first < -7.0, first  # the zero-residual warm-up behaves like the zero policy
     assert best >= -4.5, returns
+
+
+def test_zero_initialised_residual_leaves_base_action_unchanged():
+    net = ActorCritic(7, torso=functools.partial(MLPTorso, (32,)), lstm_sizes=(16, 16), mlp_sizes=(32,))
+    obs = jax.random.normal(jax.random.PRNGKey(3), (5, 4, 11)) * 10.0
+    starts = jp.zeros((5, 4), bool).at[0].set(True)
+    params = net.init(jax.random.PRNGKey(4), net.initial_carry(4), obs, starts)
+    mean, _, value, _ = net.apply(params, net.initial_carry(4), obs, starts)
+    base = jax.random.uniform(jax.random.PRNGKey(5), (5, 4, 7), minval=-1, maxval=1)
+    # The executed action of the residual env, a = base + alpha * residual, at the policy mean.
+    np.testing.assert_array_equal(np.asarray(base + 0.1 * mean), np.asarray(base))
+    assert np.abs(np.asarray(value)).max() > 0  # the critic is not zeroed, only the actor's output
