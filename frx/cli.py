@@ -68,10 +68,7 @@ def coupling(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     from frx.stages import coupling as stage
 
     bank = Path(cfg.run_dir) / "demos" / "start_rotate.npz"
-    if not bank.exists():
-        typer.echo(f"frx: error: {bank} is missing; run `frx collect-demos run_dir={cfg.run_dir}` first",
-                   err=True)
-        raise typer.Exit(2)
+    _need(bank, "collect-demos", cfg.run_dir)
     c = cfg.coupling
     out = Path(cfg.run_dir) / "coupling"
     res = stage.run(make_task(cfg), bank, out, [float(x) / 1000 for x in c.offsets_mm],

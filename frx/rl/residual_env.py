@@ -97,9 +97,13 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         if shaping is not None:
             beta = beta * shaping(nxt, images(nxt))
         done = nxt.done
-        fresh = sample_starts(task, s.ctx.bank, s.ctx.phase, k_s, num_envs)
-        es = jax.tree.map(lambda a, b: jp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
-                          fresh, nxt)
+        def restart(nxt):
+            fresh = sample_starts(task, s.ctx.bank, s.ctx.phase, k_s, num_envs)
+            return jax.tree.map(lambda a, b: jp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
+                                fresh, nxt)
+
+        # Drawing starts costs a reset and a forward per env: only pay it when an episode ended.
+        es = jax.lax.cond(jp.any(done), restart, lambda x: x, nxt)
         # A restarted env gets a fresh chunk (the phase check alone would miss GRASP -> GRASP).
         chunk = s.chunk._replace(index=jp.where(done, policy.horizon, s.chunk.index))
         obs, base_action, chunk = observe(s.ctx, es, chunk, k_b)
