@@ -64,6 +64,12 @@
         <geom name="nut_0" type="box" pos="0 0 0.005" size="0.006928 0.012 0.005" euler="0 0 0" rgba="0.8 0.65 0.2 1"/>
         <geom name="nut_1" type="box" pos="0 0 0.005" size="0.006928 0.012 0.005" euler="0 0 1.0471976" rgba="0.8 0.65 0.2 1"/>
         <geom name="nut_2" type="box" pos="0 0 0.005" size="0.006928 0.012 0.005" euler="0 0 2.0943951" rgba="0.8 0.65 0.2 1"/>
+        <!-- Chamfer proxy: the top of the nut is a narrower hexagon (sizes set per variant in
+             WrenchTask._variant_geometry). It spins freely inside the slot, so only jaws that reach
+             the full-width flats below it can turn the nut: shallow insertion fails physically. -->
+        <geom name="nut_t0" type="box" pos="0 0 0.0085" size="0.006 0.01 0.0015" euler="0 0 0" rgba="0.8 0.65 0.2 1"/>
+        <geom name="nut_t1" type="box" pos="0 0 0.0085" size="0.006 0.01 0.0015" euler="0 0 1.0471976" rgba="0.8 0.65 0.2 1"/>
+        <geom name="nut_t2" type="box" pos="0 0 0.0085" size="0.006 0.01 0.0015" euler="0 0 2.0943951" rgba="0.8 0.65 0.2 1"/>
       </body>
     </body>
 
@@ -142,6 +148,12 @@
     <pair geom1="jaw_r" geom2="nut_0" friction="0.3"/>
     <pair geom1="jaw_r" geom2="nut_1" friction="0.3"/>
     <pair geom1="jaw_r" geom2="nut_2" friction="0.3"/>
+    <pair geom1="jaw_l" geom2="nut_t0" friction="0.3"/>
+    <pair geom1="jaw_l" geom2="nut_t1" friction="0.3"/>
+    <pair geom1="jaw_l" geom2="nut_t2" friction="0.3"/>
+    <pair geom1="jaw_r" geom2="nut_t0" friction="0.3"/>
+    <pair geom1="jaw_r" geom2="nut_t1" friction="0.3"/>
+    <pair geom1="jaw_r" geom2="nut_t2" friction="0.3"/>
   </contact>
 
   <actuator>

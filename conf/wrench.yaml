@@ -19,6 +19,11 @@ task:
 camera:
   height: 64
   width: 64
+  cast: auto      # ray-cast schedule: dense | loop | auto (dense on CPU, loop on GPU); same pixels
+
+bench:           # `frx bench` / `make bench`; batch sizes and steps come from the scale preset
+  render_only: false  # skip the physics-only rows
+  bounds_batch: 0     # > 0: also time physics with solver work / contacts removed at this batch
 
 video:
   episodes: 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 
 import jax
@@ -44,3 +45,38 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool) -> dict:
     dt = time.perf_counter() - t0
     return {"batch": batch, "render": render, "steps": steps, "compile_s": compile_s,
             "seconds": dt, "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0])}
+
+
+def _variant(task: WrenchTask, **opt) -> WrenchTask:
+    """The same task with some MJX solver options changed (for the bounds study only)."""
+    t = copy.copy(task)
+    for cached in ("batched", "renderer"):
+        t.__dict__.pop(cached, None)
+    t.mjx_model = task.mjx_model.replace(opt=task.mjx_model.opt.replace(**opt))
+    return t
+
+
+def bounds(task: WrenchTask, batch: int, steps: int) -> list[dict]:
+    """What limits physics throughput: the same batch with solver work or contacts removed.
+
+    Each row is physics-only control steps/s; the gap to the first row is that item's cost.
+    """
+    from mujoco.mjx._src.types import DisableBit
+
+    m = task.mjx_model
+    cases = [
+        ("as built", task),
+        (f"solver iterations {m.opt.iterations}->2, ls {m.opt.ls_iterations}->2",
+         _variant(task, iterations=2, ls_iterations=2)),
+        ("contacts off", _variant(task, disableflags=m.opt.disableflags | DisableBit.CONTACT)),
+    ]
+    rows = []
+    for name, t in cases:
+        r = measure(t, batch, steps, render=False)
+        rows.append({"case": name, **r})
+    return rows
+
+
+def contacts_per_env(task: WrenchTask) -> int:
+    state = jax.jit(task.reset)(jax.random.PRNGKey(0))
+    return int(state.data.contact.dist.shape[0])

@@ -37,7 +37,8 @@ def make_task(cfg):
     return WrenchTask(
         TaskConfig(substeps=int(t.substeps), horizons=tuple(int(h) for h in t.horizons),
                    across_flats=tuple(float(a) for a in t.across_flats), clearance=float(t.clearance)),
-        CameraConfig(height=int(cfg.camera.height), width=int(cfg.camera.width)))
+        CameraConfig(height=int(cfg.camera.height), width=int(cfg.camera.width),
+                     cast=str(cfg.camera.get("cast", "auto"))))
 
 
 @app.command("collect-demos", context_settings=_EXTRA)
@@ -101,20 +102,28 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
           json_out: Path = typer.Option(None, "--json", help="also write results here")) -> None:
     """Env control-steps/s vs batch size, physics only and with both cameras, plus compile time."""
     cfg = _setup(config, ctx.args, debug)
-    from frx.bench import measure
+    from frx.bench import bounds, contacts_per_env, measure
 
     task = make_task(cfg)
     rows = []
     typer.echo(f"{'batch':>6} {'render':>6} {'steps/s':>12} {'compile s':>10}")
-    for render in (False, True):
+    for render in [False, True][int(bool(cfg.bench.get("render_only", False))):]:
         for b in cfg.bench.batch_sizes:
             r = measure(task, int(b), int(cfg.bench.steps), render)
             rows.append(r)
             typer.echo(f"{r['batch']:>6} {str(r['render']):>6} {r['steps_per_s']:>12.0f} "
                        f"{r['compile_s']:>10.1f}")
-    typer.echo(f"device: {rows[0]['device']}")
+    typer.echo(f"device: {rows[0]['device']}; camera ray cast: {task.camera_config.cast}")
+    result = {"throughput": rows, "contacts_per_env": contacts_per_env(task),
+              "substeps": task.config.substeps, "solver_iterations": int(task.mjx_model.opt.iterations)}
+    if cfg.bench.get("bounds_batch"):
+        typer.echo(f"what bounds physics at {cfg.bench.bounds_batch} envs "
+                   f"({result['contacts_per_env']} contact slots per env, {task.config.substeps} substeps):")
+        result["bounds"] = bounds(task, int(cfg.bench.bounds_batch), int(cfg.bench.steps))
+        for r in result["bounds"]:
+            typer.echo(f"  {r['case']:<40} {r['steps_per_s']:>12.0f} steps/s")
     if json_out:
-        json_out.write_text(json.dumps(rows, indent=2))
+        json_out.write_text(json.dumps(result, indent=2))
 
 
 def _flow(cfg):

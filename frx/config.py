@@ -35,6 +35,8 @@ def _check(ok: bool, key: str, allowed: str, value) -> None:
 def validate(cfg: DictConfig) -> None:
     _check(cfg.phase in (1, 2, 3), "phase", "1..3", cfg.phase)
     _check(isinstance(cfg.seed, int) and cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
+    _check(cfg.camera.cast in ("auto", "dense", "loop"), "camera.cast", "auto, dense or loop",
+           cfg.camera.cast)
     _check(cfg.camera.height >= 16 and cfg.camera.width >= 16, "camera.height/width", ">= 16",
            f"{cfg.camera.height}x{cfg.camera.width}")
     _check(cfg.demos.episodes > 0, "demos.episodes", "> 0", cfg.demos.episodes)

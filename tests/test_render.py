@@ -51,3 +51,22 @@ def test_depth_and_colour_match_mj_ray(task, scene, cam):
     assert checked > 0.9 * len(range(0, dirs.shape[0], 5))
     assert hits > 0.5 * checked
     assert colours == hits
+
+
+def test_cast_strategies_agree(task, scene):
+    """The dense and the geom-by-geom ray cast are two schedules of the same arithmetic."""
+    import dataclasses
+
+    from frx.sim.render import Renderer
+
+    state, _, _ = scene
+    size = jp.asarray(task.variant_geom_size)[state.variant]
+    out = {}
+    for impl in ("dense", "loop"):
+        r = Renderer(task.mj_model, dataclasses.replace(task.camera_config, cast=impl))
+        out[impl] = jax.jit(r.render, static_argnums=2)(state.data, size, task.idx.third_cam)
+    rgb_d, depth_d = map(np.asarray, out["dense"])
+    rgb_l, depth_l = map(np.asarray, out["loop"])
+    assert np.abs(depth_d - depth_l).max() < 1e-6
+    assert (np.abs(rgb_d.astype(int) - rgb_l.astype(int)) <= 1).mean() == 1.0
+    assert len(np.unique(rgb_l.reshape(-1, 3), axis=0)) > 5  # a real scene, not a blank frame

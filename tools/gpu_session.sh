@@ -1,25 +1,60 @@
 #!/usr/bin/env bash
-# One device call: install the carried wheels, measure the expert (512 episodes), the coupling
-# study and the benchmark. Usage on the device: bash tools/gpu_session.sh (results under $OUT).
+# Device-side driver: run the named steps in order inside one device call, timing each, and pack
+# what they measured into $OUT/results.tar.gz (refreshed after every step, so a call cut short at
+# its limit still brings back what finished). Steps already done in this machine's run dir (a
+# warm machine keeps the ignored .device/ folder between calls) are skipped.
+#   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
+# Steps: bench, demos (paper-scale expert demos = the expert success measurement), base,
+# res1..res3 (train-residual, reward=constant), eval, coupling. SCALE (default paper) and
+# DEADLINE (seconds for the whole call, default 570) are read from the environment.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}
-mkdir -p "$OUT"
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site wheelhouse/*.whl wheelhouse/*.tar.gz > "$OUT/pip.log" 2>&1 || { cat "$OUT/pip.log"; exit 1; }
-export PYTHONPATH=/tmp/site:$PWD
-export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-echo "${FRX_COMMIT:-unknown (pass FRX_COMMIT=$(git rev-parse HEAD) from the caller; the device copy has no .git)}" | tee "$OUT/commit.txt"
+DEV=$PWD/.device
+RUN=$DEV/run
+SCALE=${SCALE:-paper}
+DEADLINE=${DEADLINE:-570}
+START=$(date +%s)
+mkdir -p "$OUT" "$DEV" "$RUN" "$DEV/res"
+if [ ! -f "$DEV/site/.ok" ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$DEV/site" \
+    wheelhouse/*.whl wheelhouse/*.tar.gz > "$DEV/res/pip.log" 2>&1 || { cat "$DEV/res/pip.log"; exit 1; }
+  touch "$DEV/site/.ok"
+fi
+export PYTHONPATH=$DEV/site:$PWD PYTHONUNBUFFERED=1
+export FRX_JAX_CACHE=$DEV/jaxcache JAX_COMPILATION_CACHE_DIR=$DEV/jaxcache
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$DEV/res/gpu.txt"
+echo "${FRX_COMMIT:-unknown}" > "$DEV/res/commit.txt"
 frx() { python3 -m frx.cli "$@" 2>&1 | grep -v -i warp; }
-if [ -z "${SKIP_EXPERT:-}" ]; then
-  frx collect-demos demos.episodes="${EPISODES:-512}" demos.batch="${EPISODES:-512}" run_dir=/tmp/run \
-    | tail -12 | tee "$OUT/expert.txt"
-  cp /tmp/run/demos/metrics.json "$OUT/expert_metrics.json" 2>/dev/null || true
-fi
-if [ -z "${SKIP_COUPLING:-}" ]; then
-  frx coupling run_dir=/tmp/run | tee "$OUT/coupling.txt"
-  cp /tmp/run/coupling/coupling.* "$OUT/" 2>/dev/null || true
-fi
-if [ -z "${SKIP_BENCH:-}" ]; then
-  frx bench bench.batch_sizes="${BENCH_SIZES:-[128,1024,4096,16384]}" bench.steps=50 \
-    --json "$OUT/bench.json" | tee "$OUT/bench.txt"
-fi
+pack() { tar -czf "$OUT/results.tar.gz" -C "$DEV" res run/demos/metrics.json $(cd "$DEV" && ls -d run/*/metrics.json run/*/*/metrics.json run/*/*.csv run/*/*/*.csv run/*/table.md run/*/*.png 2>/dev/null) 2>/dev/null; }
+step() {
+  local name=$1; shift
+  if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
+  local left=$(( DEADLINE - ($(date +%s) - START) ))
+  if [ "$left" -lt 30 ]; then echo "== $name: not started, $left s left"; return 1; fi
+  echo "== $name (limit ${left}s)"
+  local t0=$(date +%s)
+  timeout "$left" "$@" 2>&1 | grep -v -i warp | tee "$DEV/res/$name.log" | tail -25
+  local rc=${PIPESTATUS[0]}
+  local dt=$(( $(date +%s) - t0 ))
+  printf '%s\t%s\t%s\n' "$name" "$dt" "$rc" >> "$DEV/res/times.tsv"
+  [ "$rc" -eq 0 ] && touch "$RUN/.done-$name"
+  pack
+  return "$rc"
+}
+cli=(python3 -m frx.cli)
+for s in "$@"; do
+  case $s in
+    bench) step bench "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[1024,4096,16384]" bench.bounds_batch=4096 \
+             --json "$DEV/res/bench.json" \
+           && step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
+             bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
+    demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
+    base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;
+    res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE run_dir="$RUN" ;;
+    eval) step eval "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ;;
+    coupling) step coupling "${cli[@]}" coupling scale=$SCALE run_dir="$RUN" ;;
+    *) echo "unknown step $s"; exit 2 ;;
+  esac || break
+done
+cat "$DEV/res/times.tsv"
+pack

@@ -7,6 +7,7 @@ demos:
 bench:
   batch_sizes: [128, 512, 1024, 2048, 4096, 8192, 16384]
   steps: 50
+  bounds_batch: 4096
 coupling:
   per_point: 128
 base:

@@ -41,6 +41,10 @@ class TaskConfig:
     jaw_thickness: float = 0.007
     jaw_height: float = 0.008
     nut_height: float = 0.010
+    # Chamfer proxy: the top `chamfer_frac` of the nut is a hexagon `chamfer_af_scale` x across-flats,
+    # narrow enough to spin inside the slot, so the jaws must reach below it to turn the nut.
+    chamfer_frac: float = 0.3
+    chamfer_af_scale: float = 0.85
     # Reset randomization (uniform, +-): fixture positions (m) and holder yaw (rad).
     holder_center: tuple[float, float] = (0.0, -0.10)
     bolt_center: tuple[float, float] = (0.0, 0.10)
@@ -72,6 +76,7 @@ class Indices(NamedTuple):
     finger_qpos: tuple[int, int]
     finger_dof: tuple[int, int]
     nut_geoms: tuple[int, int, int]
+    nut_top_geoms: tuple[int, int, int]  # the narrower chamfer-proxy layer
     jaw_geoms: tuple[int, int, int]  # left, right, back
     bolt_post: int
     lip: int
@@ -134,6 +139,7 @@ class WrenchTask:
                          int(m.jnt_qposadr[name(J, "finger_r")])),
             finger_dof=(int(m.jnt_dofadr[name(J, "finger_l")]), int(m.jnt_dofadr[name(J, "finger_r")])),
             nut_geoms=tuple(name(G, f"nut_{i}") for i in range(3)),
+            nut_top_geoms=tuple(name(G, f"nut_t{i}") for i in range(3)),
             jaw_geoms=(name(G, "jaw_l"), name(G, "jaw_r"), name(G, "jaw_back")),
             bolt_post=name(G, "bolt_post"),
             lip=name(G, "lip_a"),
@@ -159,9 +165,13 @@ class WrenchTask:
         for af in cfg.across_flats:
             size = np.array(m.geom_size, dtype=np.float32)
             pos = np.array(m.geom_pos, dtype=np.float32)
+            low = cfg.nut_height * (1.0 - cfg.chamfer_frac)
             for g in idx.nut_geoms:
-                size[g] = _hex_box_sizes(af, cfg.nut_height)
-                pos[g] = [0.0, 0.0, cfg.nut_height / 2.0]
+                size[g] = _hex_box_sizes(af, low)
+                pos[g] = [0.0, 0.0, low / 2.0]
+            for g in idx.nut_top_geoms:
+                size[g] = _hex_box_sizes(cfg.chamfer_af_scale * af, cfg.nut_height - low)
+                pos[g] = [0.0, 0.0, (low + cfg.nut_height) / 2.0]
             vertex = af / np.sqrt(3.0)
             back_x = -(vertex + 0.0015)  # slot floor clears the nut's corners
             front_x = 0.75 * af
