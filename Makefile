@@ -42,6 +42,6 @@ wheelhouse:
 	  --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
 	  --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d wheelhouse \
 	  mujoco==3.17.0 mujoco-mjx==3.17.0 brax hydra-core omegaconf==2.3.0 \
-	  absl-py etils glfw pyopengl trimesh tqdm ml-collections jaxopt
+	  absl-py etils glfw pyopengl trimesh tqdm ml-collections jaxopt tensorboardX
 	# omegaconf==2.3.0 pins antlr4 4.9.*, which PyPI has as an sdist only (pure Python).
 	$(PY) -m pip download -q --no-deps --no-binary=:all: -d wheelhouse antlr4-python3-runtime==4.9.3

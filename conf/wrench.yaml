@@ -42,6 +42,7 @@ base:             # flow-matching chunk policy (the pi0 stand-in)
 
 residual:
   alpha: 0.1
+  checkpoint_every: 10   # iterations between resumable checkpoints (ckpt/)
   lstm: [256, 256]
   mlp: [512, 256, 128]
 

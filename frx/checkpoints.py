@@ -3,6 +3,7 @@ so a killed stage never leaves a half-written checkpoint under the real name."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -11,14 +12,19 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+SIDECAR = "frx_meta.json"
 
-def save(path: Path, tree: Any) -> None:
+
+def save(path: Path, tree: Any, meta: dict | None = None) -> None:
+    """Write `tree` (and a JSON `meta` beside it, inside the same directory) atomically."""
     path = Path(path).absolute()
     tmp = path.with_name(path.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     ckpt = ocp.StandardCheckpointer()
     ckpt.save(tmp, tree)
     ckpt.wait_until_finished()
+    if meta is not None:
+        (tmp / SIDECAR).write_text(json.dumps(meta))
     shutil.rmtree(path, ignore_errors=True)
     tmp.rename(path)
 
@@ -32,3 +38,25 @@ def load(path: Path, like: Any) -> Any:
     # Orbax hands back arrays committed to a device; jit outputs are uncommitted, and jit keys
     # its cache on that, so a restored tree would make the first reuse of a program recompile.
     return jax.tree.map(lambda a: jax.numpy.asarray(np.asarray(a)), tree)
+
+
+def load_meta(path: Path) -> dict | None:
+    """The JSON saved with a checkpoint, or None where there is none."""
+    f = Path(path) / SIDECAR
+    return json.loads(f.read_text()) if f.exists() else None
+
+
+def save_state(path: Path, tree: Any, meta: dict | None = None) -> None:
+    """A whole training state (env batch, optimiser, RNG) as its flat list of leaves.
+
+    Orbax refuses zero-size arrays, which MJX data has (e.g. `act` without actuator state);
+    those are rebuilt from the template on load, everything else is stored bit for bit.
+    """
+    leaves = jax.tree.leaves(tree)
+    save(path, {f"{i:05d}": x for i, x in enumerate(leaves) if np.size(x) > 0}, meta)
+
+
+def load_state(path: Path, like: Any) -> Any:
+    leaves, treedef = jax.tree.flatten(like)
+    stored = load(path, {f"{i:05d}": x for i, x in enumerate(leaves) if np.size(x) > 0})
+    return jax.tree.unflatten(treedef, [stored.get(f"{i:05d}", x) for i, x in enumerate(leaves)])

@@ -199,7 +199,8 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     r = cfg.residual
     out = run_dir / "residual" / str(cfg.reward) / f"phase_{k + 1}"
     m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),
-                  int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size))
+                  int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size),
+                  checkpoint_every=int(r.checkpoint_every))
     typer.echo(f"train-residual phase {k + 1} -> {out}: {m['samples']} samples, "
                f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
 

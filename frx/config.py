@@ -51,6 +51,8 @@ def validate(cfg: DictConfig) -> None:
     _check(cfg.ppo.num_envs > 0 and cfg.ppo.minibatches > 0 and cfg.ppo.num_envs % cfg.ppo.minibatches == 0,
            "ppo.minibatches", f"a divisor of ppo.num_envs={cfg.ppo.num_envs}", cfg.ppo.minibatches)
     _check(0 < cfg.residual.alpha <= 1, "residual.alpha", "(0, 1]", cfg.residual.alpha)
+    _check(cfg.residual.checkpoint_every > 0, "residual.checkpoint_every", "> 0",
+           cfg.residual.checkpoint_every)
     _check(cfg.eval.episodes > 0 and cfg.eval.seeds > 0, "eval.episodes/seeds", "> 0",
            f"{cfg.eval.episodes}/{cfg.eval.seeds}")
     _check(cfg.base.steps > 0 and cfg.base.batch > 0, "base.steps/batch", "> 0",

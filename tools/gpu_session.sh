@@ -4,7 +4,7 @@
 # its limit still brings back what finished). Steps already done in this machine's run dir (a
 # warm machine keeps the ignored .device/ folder between calls) are skipped.
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
-# Steps: bench, demos (paper-scale expert demos = the expert success measurement), base,
+# Steps: bench (4096 envs + bounds), bench-sizes, bench-dense, demos (paper-scale expert demos = the expert success measurement), base,
 # res1..res3 (train-residual, reward=constant), eval, coupling. SCALE (default paper) and
 # DEADLINE (seconds for the whole call, default 570) are read from the environment.
 set -uo pipefail
@@ -25,7 +25,9 @@ export FRX_JAX_CACHE=$DEV/jaxcache JAX_COMPILATION_CACHE_DIR=$DEV/jaxcache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$DEV/res/gpu.txt"
 echo "${FRX_COMMIT:-unknown}" > "$DEV/res/commit.txt"
 frx() { python3 -m frx.cli "$@" 2>&1 | grep -v -i warp; }
-pack() { tar -czf "$OUT/results.tar.gz" -C "$DEV" res run/demos/metrics.json $(cd "$DEV" && ls -d run/*/metrics.json run/*/*/metrics.json run/*/*.csv run/*/*/*.csv run/*/table.md run/*/*.png 2>/dev/null) 2>/dev/null; }
+# Everything small a stage writes (metrics, curves, tables, plots), not checkpoints or banks.
+pack() { (cd "$DEV" && find res run \( -name '*.json' -o -name '*.csv' -o -name '*.md' -o -name '*.png' \
+  -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -); }
 step() {
   local name=$1; shift
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
@@ -44,9 +46,12 @@ step() {
 cli=(python3 -m frx.cli)
 for s in "$@"; do
   case $s in
-    bench) step bench "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[1024,4096,16384]" bench.bounds_batch=4096 \
-             --json "$DEV/res/bench.json" \
-           && step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
+    # Each bench program compiles for ~50 s on an H100: keep the list short.
+    bench) step bench "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[4096]" bench.bounds_batch=4096 \
+             --json "$DEV/res/bench.json" ;;
+    bench-sizes) step bench-sizes "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[1024,16384]" \
+             --json "$DEV/res/bench_sizes.json" ;;
+    bench-dense) step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;

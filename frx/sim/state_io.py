@@ -16,7 +16,7 @@ import jax.numpy as jp
 import numpy as np
 from mujoco import mjx
 
-from frx.sim.wrench_task import EnvState, WrenchTask
+from frx.sim.wrench_task import EnvState, WrenchTask, full_precision
 
 _DATA_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time", "qacc_warmstart")
 
@@ -59,7 +59,7 @@ def restore(task: WrenchTask, arrays: dict[str, np.ndarray]) -> EnvState:
 
 
 def _forward(task: WrenchTask, state: EnvState) -> mjx.Data:
-    fwd = jax.jit(jax.vmap(lambda s: mjx.forward(task.model_of(s), s.data)))
+    fwd = jax.jit(jax.vmap(full_precision(lambda s: mjx.forward(task.model_of(s), s.data))))
     return fwd(state)
 
 
@@ -68,4 +68,4 @@ def from_arrays(task: WrenchTask, arrays: dict[str, jax.Array], template: EnvSta
     data = template.data.replace(**{k: arrays[f"data.{k}"] for k in _DATA_FIELDS})
     fields = {f: arrays[f] for f in template.__dataclass_fields__ if f != "data" and f in arrays}
     state = template.replace(data=data, **fields)
-    return state.replace(data=mjx.forward(task.model_of(state), state.data))
+    return state.replace(data=full_precision(mjx.forward)(task.model_of(state), state.data))

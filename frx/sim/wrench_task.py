@@ -8,6 +8,7 @@ pure; batch them with `jax.vmap` (see `batched`). The task knows nothing of lear
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import cached_property
 from pathlib import Path
 from typing import NamedTuple
@@ -26,6 +27,20 @@ from frx.sim.render import CameraConfig, Renderer
 ASSET = Path(__file__).resolve().parents[2] / "assets" / "wrench_nut.xml"
 
 GRASP, INSERT, ROTATE = 0, 1, 2
+
+
+def full_precision(fn):
+    """Trace `fn` with true float32 matmuls. JAX's GPU default computes float32 dots in TF32
+    (10-bit mantissa); the constraint solver and the 1 mm depth test need the full 23 bits.
+    Networks elsewhere keep the fast default."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
 PHASE_NAMES = ("grasp", "insert", "rotate")
 
 
@@ -223,6 +238,7 @@ class WrenchTask:
         return jp.pi / 6.0 - jp.arccos(c)
 
     # ----------------------------------------------------------------- reset
+    @full_precision
     def reset(self, key: jax.Array, variant: jax.Array | None = None) -> EnvState:
         """A fresh episode at the start of GRASP with randomized fixtures, nut angle, variant."""
         cfg, idx = self.config, self.idx
@@ -271,6 +287,7 @@ class WrenchTask:
             diverged=jp.asarray(False))
 
     # ----------------------------------------------------------------- step
+    @full_precision
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """One 20 Hz control step: 7-D OSC delta -> servo targets -> `substeps` physics steps."""
         cfg = self.config
@@ -401,6 +418,7 @@ class WrenchTask:
     def renderer(self) -> Renderer:
         return Renderer(self.mj_model, self.camera_config)
 
+    @full_precision
     def images(self, state: EnvState) -> dict[str, jax.Array]:
         """Both cameras, RGB uint8 [H, W, 3] (depth is available from `renderer` directly)."""
         size = jp.asarray(self.variant_geom_size)[state.variant]

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from frx import checkpoints
 from frx.policies.encoder import BaseEncoder
 from frx.policies.flow import FlowConfig, FlowPolicy
-from frx.sim.wrench_task import EnvState, WrenchTask
+from frx.sim.wrench_task import EnvState, WrenchTask, full_precision
 
 E2E = "e2e"
 
@@ -57,7 +57,7 @@ def render_batch(task: WrenchTask, template: EnvState, arrays: dict, t: jax.Arra
         model = task.model_of(s)
         d = s.data.replace(qpos=arrays["qpos"][t, ep], mocap_pos=arrays["mocap_pos"][ep],
                            mocap_quat=arrays["mocap_quat"][ep])
-        d = mjx.camlight(model, mjx.kinematics(model, d))
+        d = full_precision(lambda: mjx.camlight(model, mjx.kinematics(model, d)))()
         s = s.replace(data=d)
         imgs = task.images(s)
         return {"third": imgs["third"], "wrist": imgs["wrist"], "proprio": task.proprio(s)}

@@ -2,11 +2,15 @@
 
 Critic-only warm-up (actor frozen, base actions only), then joint training. Reward is
 beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight, next issue: pass `shaping`).
+
+Every `checkpoint_every` iterations the whole training state (params, optimiser, env batch,
+LSTM carries, RNG) is written atomically to `ckpt/`; re-running the same command resumes from it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -14,6 +18,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jp
 import numpy as np
+from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from frx import checkpoints
@@ -27,7 +32,7 @@ from frx.stages.train_base import load_policy
 
 def run(task: WrenchTask, base_dir: Path, bank: dict | None, phase: int, out_dir: Path, flow,
         ppo_cfg: ppo.PPOConfig, warmup_iters: int, iters: int, alpha: float, seed: int,
-        net_sizes: dict, bank_size: int, shaping=None) -> dict:
+        net_sizes: dict, bank_size: int, shaping=None, checkpoint_every: int = 10) -> dict:
     """`bank` None means GRASP: its start states are a bank of `bank_size` fresh resets."""
     out_dir.mkdir(parents=True, exist_ok=True)
     policy, base_params = load_policy(task, flow, base_dir)
@@ -38,29 +43,63 @@ def run(task: WrenchTask, base_dir: Path, bank: dict | None, phase: int, out_dir
     env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping)
     net = residual_net(**net_sizes)
     ts = ppo.init(jax.random.PRNGKey(seed), env, net, ppo_cfg, ctx)
-    rows, t0 = [], time.time()
-    csv = out_dir / "curve.csv"
-    csv.write_text("iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s\n")
     update, tx = ppo.make_update(env, net, ppo_cfg)
-    for stage, n, critic_only in (("warmup", warmup_iters, True), ("joint", iters, False)):
-        opt = tx.init(ts.params)
-        bar = tqdm(range(n), desc=f"train-residual phase {phase + 1} {stage}", unit="it")
-        for _ in bar:
-            ts, opt, m = update(ts, opt, critic_only)
-            m = jax.tree.map(float, m)
-            # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
-            row = (len(rows), stage, m["mean_return"], m["episodes"], m["v_loss"],
-                   m.get("approx_kl", 0.0), time.time() - t0)
-            rows.append(row)
-            with csv.open("a") as f:
-                f.write(",".join(str(x) for x in row) + "\n")
-            bar.set_postfix(success=f"{m['mean_return']:.3f}", eps=int(m["episodes"]))
+    opt = tx.init(ts.params)
+    schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
+    # Everything that shapes the trajectory except the iteration count (extending a run resumes it).
+    fingerprint = hashlib.sha256(json.dumps(
+        [dataclasses.asdict(ppo_cfg), warmup_iters, alpha, seed, net_sizes, bank_size, phase,
+         shaping is None], sort_keys=True, default=str).encode()).hexdigest()[:16]
+    rows, done, prior_s = _resume(out_dir / "ckpt", fingerprint, (ts, opt))
+    if done:
+        ts, opt = checkpoints.load_state(out_dir / "ckpt", (ts, opt))
+        print(f"train-residual phase {phase + 1}: resuming at iteration {done} of {len(schedule)}")
+    t0 = time.time() - prior_s
+    csv = out_dir / "curve.csv"
+    csv.write_text(_CSV_HEADER + "".join(",".join(map(str, r)) + "\n" for r in rows))
+    tb = SummaryWriter(str(out_dir / "tb"), purge_step=done or None)
+    bar = tqdm(range(done, len(schedule)), desc=f"train-residual phase {phase + 1}", unit="it",
+               initial=done, total=len(schedule))
+    for k in bar:
+        stage, critic_only = schedule[k]
+        if k == warmup_iters:
+            opt = tx.init(ts.params)  # joint training starts with fresh Adam moments
+        ts, opt, m = update(ts, opt, critic_only)
+        m = jax.tree.map(float, m)
+        # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
+        row = [k, stage, m["mean_return"], m["episodes"], m["v_loss"], m.get("approx_kl", 0.0),
+               round(time.time() - t0, 3)]
+        rows.append(row)
+        with csv.open("a") as f:
+            f.write(",".join(map(str, row)) + "\n")
+        for name in ("mean_return", "episodes", "v_loss", "approx_kl"):
+            if name in m:
+                tb.add_scalar(f"{stage}/{name}", m[name], k)
+        bar.set_postfix(stage=stage, success=f"{m['mean_return']:.3f}", eps=int(m["episodes"]))
+        if (k + 1) % checkpoint_every == 0 or k + 1 == len(schedule):
+            checkpoints.save_state(out_dir / "ckpt", (ts, opt), meta={
+                "fingerprint": fingerprint, "rows": rows, "wall_s": time.time() - t0})
+    tb.close()
     checkpoints.save(out_dir / "params", ts.params)
     joint = [r for r in rows if r[1] == "joint"]
     metrics = {"phase": phase + 1, "iterations": iters, "warmup_iterations": warmup_iters,
                "ppo": dataclasses.asdict(ppo_cfg), "alpha": alpha,
                "samples": (warmup_iters + iters) * ppo_cfg.num_envs * ppo_cfg.rollout_len,
                "final_success": float(np.mean([r[2] for r in joint[-5:]])) if joint else None,
-               "wall_time_s": time.time() - t0}
+               "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+_CSV_HEADER = "iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s\n"
+
+
+def _resume(ckpt: Path, fingerprint: str, like) -> tuple[list, int, float]:
+    """(rows so far, iterations done, wall seconds spent) from a checkpoint of the same run."""
+    meta = checkpoints.load_meta(ckpt) if ckpt.exists() else None
+    if meta is None:
+        return [], 0, 0.0
+    if meta["fingerprint"] != fingerprint:
+        print(f"train-residual: {ckpt} is from a different configuration; starting afresh")
+        return [], 0, 0.0
+    return [list(r) for r in meta["rows"]], len(meta["rows"]), float(meta["wall_s"])
