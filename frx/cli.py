@@ -191,11 +191,9 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
         typer.echo("frx: error: reward=foresight needs the foresight predictor (fit-predictor), "
                    "which is not built yet; use reward=constant", err=True)
         raise typer.Exit(2)
-    bank = None
-    if k > 0:
-        bank_path = run_dir / "demos" / ("start_insert.npz" if k == 1 else "start_rotate.npz")
-        _need(bank_path, "collect-demos", run_dir)
-        bank = state_io.load(bank_path)
+    bank_path = run_dir / "demos" / f"start_{('grasp', 'insert', 'rotate')[k]}.npz"
+    _need(bank_path, "collect-demos", run_dir)
+    bank = state_io.load(bank_path)
     r = cfg.residual
     out = run_dir / "residual" / str(cfg.reward) / f"phase_{k + 1}"
     m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),

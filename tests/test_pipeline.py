@@ -31,7 +31,7 @@ def test_collect_demos(run_dir):
     with np.load(out / "demos.npz") as z:
         assert z["action"].shape == (200, 4, 7) and np.isfinite(z["action"]).all()
         assert z["done"].shape == (200, 4)
-    for bank in ("start_insert.npz", "start_rotate.npz"):
+    for bank in ("start_grasp.npz", "start_insert.npz", "start_rotate.npz"):
         with np.load(out / bank) as z:
             assert z["variant"].shape[0] >= 1  # the expert got through at least once
     assert "scale_name: smoke" in (out / "config.yaml").read_text()

@@ -47,11 +47,6 @@ def base_obs(task: WrenchTask, state: EnvState, imgs: dict) -> dict:
     return {"third": imgs["third"], "wrist": imgs["wrist"], "proprio": jax.vmap(task.proprio)(state)}
 
 
-def reset_bank(task: WrenchTask, key: jax.Array, size: int) -> dict[str, np.ndarray]:
-    """GRASP's start states: a bank of fresh resets (so every phase starts from a bank)."""
-    return state_io.to_arrays(task.batched.reset(jax.random.split(key, size)))
-
-
 def fixed_size_bank(bank: dict[str, np.ndarray], size: int, seed: int) -> dict[str, np.ndarray]:
     """Resample a bank to `size` entries, so banks of every phase have the same shapes."""
     n = bank["variant"].shape[0]

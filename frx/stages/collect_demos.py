@@ -56,12 +56,14 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
     steps = sum(task.config.horizons)
     rollout = _expert_chunk(task, expert, steps)
     key = jax.random.PRNGKey(seed)
-    finals, banks1, banks2, recs = [], [], [], []
+    starts, finals, banks1, banks2, recs = [], [], [], [], []
     t0 = time.time()
     n_batches = -(-episodes // batch)
     for i in tqdm(range(n_batches), desc="collect-demos", unit="batch"):
         keys = jax.random.split(jax.random.fold_in(key, i), batch)
-        final, b1, b2, rec = rollout(task.batched.reset(keys))
+        initial = task.batched.reset(keys)
+        starts.append(state_io.to_arrays(initial))
+        final, b1, b2, rec = rollout(initial)
         finals.append(state_io.to_arrays(final))
         banks1.append(state_io.to_arrays(b1))
         banks2.append(state_io.to_arrays(b2))
@@ -69,6 +71,9 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
             recs.append([np.asarray(r) for r in rec])
     cat = lambda xs: {k: np.concatenate([x[k] for x in xs])[:episodes] for k in xs[0]}  # noqa: E731
     final, b1, b2 = cat(finals), cat(banks1), cat(banks2)
+    # GRASP's start bank is the resets the expert started from, so every phase's residual
+    # training draws its starts from a stored bank in the same way.
+    state_io.save_arrays(out_dir / "start_grasp.npz", cat(starts))
     metrics = per_phase_success(final)
     variants = final["variant"]
     metrics["per_variant"] = {int(v): per_phase_success({k: a[variants == v] for k, a in final.items()})

@@ -24,20 +24,18 @@ from tqdm import tqdm
 from frx import checkpoints
 from frx.policies.encoder import wrist_trunk_params
 from frx.rl import ppo
-from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env, reset_bank
+from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env
 from frx.sim.wrench_task import WrenchTask
 from frx.stages.evaluate import residual_net
 from frx.stages.train_base import load_policy
 
 
-def run(task: WrenchTask, base_dir: Path, bank: dict | None, phase: int, out_dir: Path, flow,
+def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path, flow,
         ppo_cfg: ppo.PPOConfig, warmup_iters: int, iters: int, alpha: float, seed: int,
         net_sizes: dict, bank_size: int, shaping=None, checkpoint_every: int = 10) -> dict:
-    """`bank` None means GRASP: its start states are a bank of `bank_size` fresh resets."""
+    """`bank`: the phase's start states (state_io arrays), resampled to `bank_size`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     policy, base_params = load_policy(task, flow, base_dir)
-    if bank is None:
-        bank = reset_bank(task, jax.random.PRNGKey(seed + 7919), bank_size)
     bank = {k: jp.asarray(v) for k, v in fixed_size_bank(bank, bank_size, seed).items()}
     ctx = ResidualContext(base_params, wrist_trunk_params(base_params), bank, jp.asarray(phase, jp.int32))
     env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping)
