@@ -46,6 +46,20 @@ residual:
   lstm: [256, 256]
   mlp: [512, 256, 128]
 
+foresight:       # collect-terminals, label-rollouts, fit-predictor (paper Sec. VI-A, Alg. 2)
+  terminals: 2560        # N successful terminal states per boundary
+  batch: 512             # collect-terminals episodes per device batch
+  max_batches: 64        # give up after this many batches (the base may rarely succeed)
+  top_up_with_expert: false  # fill a shortfall with expert boundary states (smoke scale only)
+  k_rep: 5               # label rollouts per terminal state
+  label_batch: 2560      # envs per label-rollouts device batch
+  epochs: 20
+  fit_batch: 128
+  lr: 3.0e-4
+  token: 128
+  heads: 4
+  init: base             # predictor trunks start from the base encoder (base) or from scratch
+
 ppo:
   rollout_len: 64
   epochs: 4

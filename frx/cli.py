@@ -14,6 +14,35 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 _EXTRA = {"allow_extra_args": True, "ignore_unknown_options": True}
 CONFIG = typer.Option("wrench", "--config", help="experiment config under conf/")
 DEBUG = typer.Option(False, "--debug", help="show full tracebacks")
+FORCE = typer.Option(False, "--force", help="redo the stage even if its outputs are up to date")
+
+
+def _conf(cfg, keys: list[str]) -> dict:
+    from omegaconf import OmegaConf
+
+    out = {}
+    for k in keys:
+        v = OmegaConf.select(cfg, k)
+        out[k] = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+    return out
+
+
+def _fresh(cfg, stage: str, out: Path, keys: list[str], inputs: list[Path], force: bool) -> bool:
+    """True (and say so) when `out` was made by this stage from the same config and inputs."""
+    from frx import manifest
+
+    if not force and manifest.is_fresh(out, stage, _conf(cfg, keys), inputs):
+        typer.echo(f"{stage}: {out} is up to date (same config and inputs); skipped (--force redoes it)")
+        return True
+    return False
+
+
+def _done(cfg, stage: str, out: Path, keys: list[str], inputs: list[Path], metrics: dict, t0: float) -> None:
+    import time
+
+    from frx import manifest
+
+    manifest.write(out, stage, _conf(cfg, keys), inputs, metrics, time.time() - t0)
 
 
 def _setup(config: str, overrides: list[str], debug: bool):
@@ -42,13 +71,17 @@ def make_task(cfg):
 
 
 @app.command("collect-demos", context_settings=_EXTRA)
-def collect_demos(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
+def collect_demos(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG, force: bool = FORCE) -> None:
     """Scripted expert from reset: demonstrations, phase start banks, per-phase success."""
+    import time
+
     cfg = _setup(config, ctx.args, debug)
     from frx import config as frx_config
     from frx.stages import collect_demos as stage
 
-    out = Path(cfg.run_dir) / "demos"
+    out, t0, keys = Path(cfg.run_dir) / "demos", time.time(), ["task", "demos", "seed"]
+    if _fresh(cfg, "collect-demos", out, keys, [], force):
+        return
     metrics = stage.run(make_task(cfg), out, int(cfg.demos.episodes), int(cfg.demos.batch),
                         int(cfg.seed))
     (out / "config.yaml").write_text(frx_config.to_yaml(cfg))
@@ -60,6 +93,8 @@ def collect_demos(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG)
         typer.echo(f"  variant {v}: {rates} ({m['episodes']} episodes)")
     typer.echo(f"  episodes: {metrics['episodes']}  nan resets: {metrics['nan_resets']}"
                f"  wall: {metrics['wall_time_s']:.1f}s")
+    _done(cfg, "collect-demos", out, keys, [], {k: metrics[k] for k in ("grasp", "insert", "rotate", "full")},
+          t0)
 
 
 @app.command("coupling", context_settings=_EXTRA)
@@ -141,15 +176,19 @@ def _need(path: Path, stage: str, run_dir) -> None:
 
 
 @app.command("train-base", context_settings=_EXTRA)
-def train_base(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
+def train_base(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG, force: bool = FORCE) -> None:
     """Behaviour-clone the flow-matching base policies: one per phase and one end-to-end."""
+    import time
+
     cfg = _setup(config, ctx.args, debug)
     from frx.sim import state_io
     from frx.stages import train_base as stage
 
-    run_dir = Path(cfg.run_dir)
+    run_dir, t0, keys = Path(cfg.run_dir), time.time(), ["task", "camera", "base", "seed"]
     demos_path = run_dir / "demos" / "demos.npz"
     _need(demos_path, "collect-demos", run_dir)
+    if _fresh(cfg, "train-base", run_dir / "base", keys, [demos_path], force):
+        return
     demos = state_io.load(demos_path)
     task = make_task(cfg)
     b = cfg.base
@@ -159,6 +198,7 @@ def train_base(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) ->
                             int(cfg.seed), run_dir / "base" / name)
         typer.echo(f"train-base {name}: {m['samples']} samples, final loss {m['final_loss']:.4f}, "
                    f"{m['wall_time_s']:.1f}s")
+    _done(cfg, "train-base", run_dir / "base", keys, [demos_path], {}, t0)
 
 
 def _ppo(cfg):
@@ -177,8 +217,12 @@ def _net_sizes(cfg) -> dict:
 
 @app.command("train-residual", context_settings=_EXTRA)
 def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
-                   phase: int = typer.Option(None, "--phase", help="1..3 (same as phase=)")) -> None:
+                   phase: int = typer.Option(None, "--phase", help="1..3 (same as phase=)"),
+                   force: bool = FORCE) -> None:
     """PPO on a residual over the frozen base of one phase (reward=constant or foresight)."""
+    import time
+
+    t0 = time.time()
     args = list(ctx.args) + ([f"phase={phase}"] if phase is not None else [])
     cfg = _setup(config, args, debug)
     from frx.sim import state_io
@@ -187,66 +231,276 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     run_dir, k = Path(cfg.run_dir), int(cfg.phase) - 1
     base_dir = run_dir / "base" / f"phase_{k + 1}"
     _need(base_dir / "params", "train-base", run_dir)
-    if cfg.reward != "constant":
-        typer.echo("frx: error: reward=foresight needs the foresight predictor (fit-predictor), "
-                   "which is not built yet; use reward=constant", err=True)
-        raise typer.Exit(2)
+    shaping = shaping_params = None
+    if cfg.reward == "foresight":
+        if k == 2:
+            typer.echo("frx: error: ROTATE is the last phase: it has no next phase to foresee, so its "
+                       "foresight residual is the constant-reward one (`reward=constant --phase 3`)",
+                       err=True)
+            raise typer.Exit(2)
+        from frx.stages import fit_predictor
+
+        net_p = _predictor(cfg)
+        pdir = _predictor_dir(run_dir, k + 1)
+        _need(pdir / "params", f"fit-predictor --phase {k + 1}", run_dir)
+        from frx import checkpoints
+
+        like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+        shaping, shaping_params = fit_predictor.shaping(net_p), checkpoints.load(pdir / "params", like)
     bank_path = run_dir / "demos" / f"start_{('grasp', 'insert', 'rotate')[k]}.npz"
     _need(bank_path, "collect-demos", run_dir)
     bank = state_io.load(bank_path)
     r = cfg.residual
     out = run_dir / "residual" / str(cfg.reward) / f"phase_{k + 1}"
+    keys = ["task", "camera", "base", "residual", "ppo", "reward", "phase", "seed", "foresight.token",
+            "foresight.heads"]
+    inputs = [base_dir / "params", bank_path] + ([_predictor_dir(run_dir, k + 1) / "params"]
+                                                 if shaping is not None else [])
+    if _fresh(cfg, "train-residual", out, keys, inputs, force):
+        return
     m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),
                   int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size),
-                  checkpoint_every=int(r.checkpoint_every))
+                  checkpoint_every=int(r.checkpoint_every), shaping=shaping, shaping_params=shaping_params)
     typer.echo(f"train-residual phase {k + 1} -> {out}: {m['samples']} samples, "
                f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
+    _done(cfg, "train-residual", out, keys, inputs, {"final_success": m["final_success"]}, t0)
+
+
+def _predictor(cfg):
+    from frx.foresight.predictor import ForesightPredictor
+
+    f = cfg.foresight
+    return ForesightPredictor(token=int(f.token), heads=int(f.heads))
+
+
+def _predictor_dir(run_dir: Path, k: int) -> Path:
+    """The predictor of boundary k -> k+1 (k 1-based)."""
+    return run_dir / "predictor" / f"phase_{k}"
+
+
+def _phase_below_last(cfg) -> int:
+    k = int(cfg.phase)
+    if k == 3:
+        typer.echo("frx: error: phase=3 is the last phase: the boundaries are 1 -> 2 and 2 -> 3; "
+                   "use --phase 1 or --phase 2", err=True)
+        raise typer.Exit(2)
+    return k
+
+
+def _base_params(run_dir: Path) -> list[Path]:
+    return [run_dir / "base" / n / "params" for n in ("phase_1", "phase_2", "phase_3", "e2e")]
+
+
+def _phase_args(ctx, phase):
+    return list(ctx.args) + ([f"phase={phase}"] if phase is not None else [])
+
+
+PHASE = typer.Option(None, "--phase", help="1..3 (same as phase=)")
+
+
+@app.command("collect-terminals", context_settings=_EXTRA)
+def collect_terminals(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+        phase: int = PHASE, force: bool = FORCE) -> None:
+    """Successful terminal states (+ both images) of the base policy of phase k < K."""
+    import time
+
+    cfg = _setup(config, _phase_args(ctx, phase), debug)
+    k = _phase_below_last(cfg)
+    from frx.sim import state_io
+    from frx.stages import collect_terminals as stage
+    from frx.stages import evaluate as ev
+    from frx.stages.methods import chained, load_bases
+
+    run_dir, task, f = Path(cfg.run_dir), make_task(cfg), cfg.foresight
+    policy, bases = load_bases(task, _flow(cfg), run_dir)
+    net = ev.residual_net(**_net_sizes(cfg))
+    names = ("start_grasp", "start_insert", "start_rotate")
+    bank_path = run_dir / "demos" / f"{names[k - 1]}.npz"
+    _need(bank_path, "collect-demos", run_dir)
+    top_up = state_io.load(run_dir / "demos" / f"{names[k]}.npz") if f.top_up_with_expert else None
+    out, t0 = run_dir / "terminals" / f"phase_{k}", time.time()
+    keys = ["task", "camera", "base", "residual.alpha", "foresight.terminals", "foresight.batch",
+            "foresight.max_batches", "foresight.top_up_with_expert", "phase", "seed"]
+    inputs = _base_params(run_dir) + [bank_path]
+    if _fresh(cfg, "collect-terminals", out, keys, inputs, force):
+        return
+    rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), int(f.batch))
+    m = stage.run(task, rollout, chained(bases, None, task, net), state_io.load(bank_path), k - 1,
+                  int(f.terminals), int(f.batch), int(cfg.seed), out,
+                  max_batches=int(f.max_batches), top_up=top_up)
+    _done(cfg, "collect-terminals", out, keys, inputs, m, t0)
+    typer.echo(f"collect-terminals phase {k}: kept {m['kept']} of {m['wanted']} "
+               f"(base success {m['base_success_rate']:.3f} over {m['attempts']} episodes"
+               + (f", {m['from_expert']} expert states topped up" if m["from_expert"] else "") + ")")
+
+
+@app.command("label-rollouts", context_settings=_EXTRA)
+def label_rollouts(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+        phase: int = PHASE, force: bool = FORCE) -> None:
+    """kappa_i: K_rep rollouts of pi_{k+1} (base + residual) from every terminal state of phase k."""
+    import time
+
+    cfg = _setup(config, _phase_args(ctx, phase), debug)
+    k = _phase_below_last(cfg)
+    from frx.sim import state_io
+    from frx.stages import evaluate as ev
+    from frx.stages import label_rollouts as stage
+    from frx.stages.methods import chained, load_bases, load_residual, residual_dir, zero_residual
+
+    run_dir, task, f = Path(cfg.run_dir), make_task(cfg), cfg.foresight
+    tdir = run_dir / "terminals" / f"phase_{k}"
+    _need(tdir / "terminals.npz", f"collect-terminals --phase {k}", run_dir)
+    policy, bases = load_bases(task, _flow(cfg), run_dir)
+    net = ev.residual_net(**_net_sizes(cfg))
+    # pi_{k+1}: its own foresight residual where there is a phase after it, else constant.
+    reward = "foresight" if k + 1 < 3 else "constant"
+    residuals = [zero_residual(task, net)] * 3
+    residuals[k] = load_residual(task, net, run_dir, reward, k + 1)
+    make = lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n)  # noqa: E731
+    out, t0 = run_dir / "labels" / f"phase_{k}", time.time()
+    keys = ["task", "camera", "base", "residual", "foresight.k_rep", "foresight.label_batch", "phase", "seed"]
+    inputs = _base_params(run_dir) + [tdir / "terminals.npz",
+                                      residual_dir(run_dir, reward, k + 1) / "params"]
+    if _fresh(cfg, "label-rollouts", out, keys, inputs, force):
+        return
+    m = stage.run(task, make, chained(bases, tuple(residuals), task, net),
+                  state_io.load(tdir / "terminals.npz"), k, int(f.k_rep), int(f.label_batch),
+                  int(cfg.seed), out)
+    _done(cfg, "label-rollouts", out, keys, inputs, m, t0)
+    typer.echo(f"label-rollouts {k}->{k + 1} (pi_{k + 1} = base + {reward} residual): {m['states']} states, "
+               f"mean label {m['mean_label']:.3f}, kappa histogram {m['kappa_histogram']}")
+
+
+@app.command("fit-predictor", context_settings=_EXTRA)
+def fit_predictor(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+        phase: int = PHASE, force: bool = FORCE) -> None:
+    """The foresight predictor of boundary k -> k+1 from terminal images and their labels."""
+    import time
+
+    cfg = _setup(config, _phase_args(ctx, phase), debug)
+    k = _phase_below_last(cfg)
+    import numpy as np
+
+    from frx.foresight.predictor import FitConfig
+    from frx.stages import fit_predictor as stage
+    from frx.stages.train_base import load_policy
+
+    run_dir, f = Path(cfg.run_dir), cfg.foresight
+    images_path = run_dir / "terminals" / f"phase_{k}" / "images.npz"
+    labels_path = run_dir / "labels" / f"phase_{k}" / "labels.npz"
+    _need(images_path, f"collect-terminals --phase {k}", run_dir)
+    _need(labels_path, f"label-rollouts --phase {k}", run_dir)
+    with np.load(images_path) as z:
+        images = {v: z[v] for v in ("third", "wrist")}
+    with np.load(labels_path) as z:
+        kappa, k_rep = z["kappa"].astype(np.float32), int(z["k_rep"])
+    base_params, inputs = None, [images_path, labels_path]
+    out, t0 = _predictor_dir(run_dir, k), time.time()
+    keys = ["camera", "foresight.epochs", "foresight.fit_batch", "foresight.lr", "foresight.token",
+            "foresight.heads", "foresight.init", "phase", "seed"]
+    if f.init == "base":  # the next phase's base encoder: it is the policy that sees these states
+        _need(run_dir / "base" / f"phase_{k + 1}" / "params", "train-base", run_dir)
+        inputs.append(run_dir / "base" / f"phase_{k + 1}" / "params")
+    if _fresh(cfg, "fit-predictor", out, keys, inputs, force):
+        return
+    if f.init == "base":
+        _, base_params = load_policy(make_task(cfg), _flow(cfg), run_dir / "base" / f"phase_{k + 1}")
+    m = stage.run(_predictor(cfg), images, kappa, k_rep,
+                  FitConfig(epochs=int(f.epochs), batch=int(f.fit_batch), lr=float(f.lr)), int(cfg.seed),
+                  out, f"{k}->{k + 1}", base_params)
+    _done(cfg, "fit-predictor", out, keys, inputs, {k_: m["test"][k_] for k_ in
+                                                   ("accuracy", "majority", "brier", "ece", "n_test")}, t0)
+    q = m["test"]
+    typer.echo(f"fit-predictor {k}->{k + 1}: held-out accuracy {q['accuracy']:.3f} vs majority "
+               f"{q['majority']:.3f}, Brier {q['brier']:.4f}, ECE {q['ece']:.4f} (n_test {q['n_test']})")
+
+
+def backward_plan(n_phases: int = 3) -> list[list[str]]:
+    """Algorithm 1 as stage commands: the last phase with its own reward, then for k = K-1..1
+    terminal states of the base, labels from pi_{k+1}, the predictor, and pi_k with foresight.
+    The upstream stages come first; each stage skips itself when its outputs are up to date."""
+    plan = [["collect-demos"], ["train-base"],
+            ["train-residual", "--phase", str(n_phases), "reward=constant"]]
+    for k in range(n_phases - 1, 0, -1):
+        plan += [["collect-terminals", "--phase", str(k)], ["label-rollouts", "--phase", str(k)],
+                 ["fit-predictor", "--phase", str(k)],
+                 ["train-residual", "--phase", str(k), "reward=foresight"]]
+    return plan
+
+
+@app.command("backward", context_settings=_EXTRA)
+def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+             plan_only: bool = typer.Option(False, "--plan", help="print the stages, run nothing")) -> None:
+    """Backward foresight induction (Algorithm 1), k = K..1, through the stage artifacts.
+    Re-running it after completion does no work; an interrupted stage resumes."""
+    import subprocess
+    import time
+
+    cfg = _setup(config, ctx.args, debug)  # fail on a bad override before any stage starts
+    plan = backward_plan()
+    overrides = [a for a in ctx.args if not a.startswith("phase=") and not a.startswith("reward=")]
+    t0 = time.time()
+    for i, stage_args in enumerate(plan, 1):
+        cmd = [*stage_args, "--config", config, *overrides] + (["--debug"] if debug else [])
+        typer.echo(f"backward [{i}/{len(plan)}] frx {' '.join(cmd)}")
+        if plan_only:
+            continue
+        r = subprocess.run([sys.executable, "-m", "frx.cli", *cmd])
+        if r.returncode != 0:
+            typer.echo(f"frx: error: backward stopped at stage {i} (`frx {' '.join(stage_args)}`, exit "
+                       f"{r.returncode}); fix it and re-run backward: finished stages are skipped", err=True)
+            raise typer.Exit(r.returncode)
+    if not plan_only:
+        typer.echo(f"backward: done in {time.time() - t0:.0f}s -> {cfg.run_dir}")
 
 
 @app.command("evaluate", context_settings=_EXTRA)
 def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
-    """Success of each method at every granularity: E episodes x S seeds, mean +- std."""
+    """Success of each method at every granularity (E episodes x S seeds, mean +- std), and the
+    predictors' mean score on each method's GRASP and INSERT terminal states."""
     cfg = _setup(config, ctx.args, debug)
     import jax
 
     from frx import checkpoints
-    from frx.policies.encoder import wrist_trunk_params
     from frx.stages import evaluate as stage
-    from frx.stages.train_base import E2E, load_policy
+    from frx.stages import fit_predictor
+    from frx.stages.methods import chained, end_to_end, load_bases, load_residual, residual_dir
 
-    run_dir = Path(cfg.run_dir)
-    task = make_task(cfg)
-    flow = _flow(cfg)
-    bases = []
-    for name in ("phase_1", "phase_2", "phase_3", E2E):
-        _need(run_dir / "base" / name / "params", "train-base", run_dir)
-        policy, params = load_policy(task, flow, run_dir / "base" / name)
-        bases.append(params)
+    run_dir, task = Path(cfg.run_dir), make_task(cfg)
+    policy, bases = load_bases(task, _flow(cfg), run_dir)
     banks = stage.banks_from(run_dir)
-    e = cfg.eval
-    episodes, seeds = int(e.episodes), int(e.seeds)
+    episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
     net = stage.residual_net(**_net_sizes(cfg))
-    res_dirs = [run_dir / "residual" / "constant" / f"phase_{k}" / "params" for k in (1, 2, 3)]
-    have_residual = all(p.exists() for p in res_dirs)
-    like = stage.residual_params_like(task, net)
-    if have_residual:
-        res = tuple(checkpoints.load(p, like) for p in res_dirs)
+    rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
+    all_g = list(stage.GRANULARITIES)
+    methods = {"base_e2e": (end_to_end(bases, task, net), ["full"]),
+               "base_chained": (chained(bases, None, task, net), all_g)}
+    have = lambda reward, ks: all((residual_dir(run_dir, reward, k) / "params").exists() for k in ks)  # noqa: E731
+    if have("constant", (1, 2, 3)):
+        res = tuple(load_residual(task, net, run_dir, "constant", k) for k in (1, 2, 3))
+        methods["residual"] = (chained(bases, res, task, net), all_g)
+        if have("foresight", (1, 2)):  # ROTATE has no next phase: its residual is the constant one
+            fs = tuple(load_residual(task, net, run_dir, "foresight", k) for k in (1, 2)) + (res[2],)
+            methods["foresight"] = (chained(bases, fs, task, net), all_g)
     else:
         typer.echo("evaluate: no constant-reward residuals yet (train-residual --phase 1..3); "
                    "evaluating the bases only")
-        res = (jax.tree.map(lambda x: jax.numpy.zeros(x.shape, x.dtype), like),) * 3
-    trunks = tuple(wrist_trunk_params(b) for b in bases[:3])
-    rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
-    on, off = jax.numpy.asarray(True), jax.numpy.asarray(False)
-    methods = {"base_e2e": (stage.Method((bases[3],) * 3, res, (wrist_trunk_params(bases[3]),) * 3, off),
-                            ["full"]),
-               "base_chained": (stage.Method(tuple(bases[:3]), res, trunks, off), list(stage.GRANULARITIES))}
-    if have_residual:
-        methods["residual"] = (stage.Method(tuple(bases[:3]), res, trunks, on), list(stage.GRANULARITIES))
-    results = {name: stage.evaluate(task, rollout, method, banks, grans, episodes, seeds)
-               for name, (method, grans) in methods.items()}
-    table = stage.write(results, run_dir / "eval", episodes, seeds)
-    typer.echo(table)
+    # Table III: the boundary predictors score each method's terminal states where they exist.
+    net_p, scorers = _predictor(cfg), {}
+    images = jax.jit(jax.vmap(task.images))
+    for k, gran in ((1, "grasp"), (2, "insert")):
+        pdir = _predictor_dir(run_dir, k)
+        if (pdir / "params").exists():
+            like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+            pp, f = checkpoints.load(pdir / "params", like), jax.jit(fit_predictor.shaping(net_p))
+            scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
+    results, scores = {}, {}
+    for name, (method, grans) in methods.items():
+        results[name], sc = stage.evaluate(task, rollout, method, banks, grans, episodes, seeds,
+                                           scorers if name != "base_e2e" else None)
+        if sc:
+            scores[name] = sc
+    typer.echo(stage.write(results, run_dir / "eval", episodes, seeds, scores))
 
 
 def main() -> None:
@@ -262,6 +516,11 @@ def main() -> None:
         app()
     except KeyboardInterrupt:
         sys.exit(130)
+    except FileNotFoundError as e:  # a missing upstream artifact (stages.methods.MissingArtifact)
+        if "--debug" in sys.argv:
+            raise
+        typer.echo(f"frx: error: {e}", err=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

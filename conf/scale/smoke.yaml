@@ -35,3 +35,14 @@ ppo:
 eval:
   episodes: 2
   seeds: 1
+foresight:
+  terminals: 4
+  batch: 2
+  max_batches: 1
+  top_up_with_expert: true   # the 2-step smoke bases rarely succeed; say so in the metrics
+  k_rep: 2
+  label_batch: 2
+  epochs: 2
+  fit_batch: 2
+  token: 16
+  heads: 2

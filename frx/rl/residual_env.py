@@ -4,8 +4,9 @@ From PPO's side this is an ordinary env: it takes the residual action and return
 residual's observation, the reward and done. Inside, each step
   a = base_action + alpha * residual  ->  task step  ->  reward = beta_k(s') * shaping(s')
 and finished envs restart from the phase's start bank. The base policy re-plans its chunk
-itself (frx.policies.base.act). `shaping` is the foresight hook: constant 1 for the baseline,
-the next phase's predictor for foresight (next issue).
+itself (frx.policies.base.act). `shaping(params, images)` is the foresight hook: absent for the
+constant-reward baseline, the next boundary's predictor p_phi for foresight (its params travel
+in the context as `shaping_params`).
 
 The frozen parameters and the start bank travel in the env state (`ResidualContext`) rather
 than being closed over: closed-over arrays become constants of the compiled program, so each
@@ -34,6 +35,7 @@ class ResidualContext(NamedTuple):
     trunk_params: Any
     bank: dict  # start states of the phase, leading axis = bank entry
     phase: jax.Array  # int32, 0-based
+    shaping_params: Any = None  # the foresight predictor's params (None: constant reward)
 
 
 class ResidualEnvState(NamedTuple):
@@ -67,8 +69,26 @@ def sample_starts(task: WrenchTask, bank: dict, phase: jax.Array, key: jax.Array
                      diverged=jp.zeros(n, bool), final_phase=jp.full((n,), phase, jp.int32))
 
 
+Shaping = Callable[[Any, dict], jax.Array]  # (params, {view: [B, H, W, 3]}) -> p in [0, 1], [B]
+
+
+def terminal_reward(success: jax.Array, shaping: Shaping | None, params: Any,
+                    render: Callable[[], dict]) -> jax.Array:
+    """beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight, paper Eq. 8), [B] float32.
+
+    `render` makes the terminal observation; it and the predictor run only in steps where some
+    env succeeded (episodes end in success rarely), and the product is exactly 0 where beta is 0.
+    """
+    beta = success.astype(jp.float32)
+    if shaping is None:
+        return beta
+    p = jax.lax.cond(jp.any(success), lambda: shaping(params, render()).astype(jp.float32),
+                     lambda: jp.zeros_like(beta))
+    return jp.where(success, beta * p, 0.0)
+
+
 def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha: float,
-             shaping: Callable[[EnvState, dict], jax.Array] | None = None) -> Env:
+             shaping: Shaping | None = None) -> Env:
     images = jax.vmap(task.images)
 
     def observe(ctx: ResidualContext, es: EnvState, chunk, key):
@@ -88,9 +108,8 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         k_s, k_b = jax.random.split(key)
         action = s.base_action + alpha * residual
         nxt = task.batched.step_batch(s.task, action)
-        beta = (nxt.success & ~s.task.done).astype(jp.float32)
-        if shaping is not None:
-            beta = beta * shaping(nxt, images(nxt))
+        beta = terminal_reward(nxt.success & ~s.task.done, shaping, s.ctx.shaping_params,
+                               lambda: images(nxt))
         done = nxt.done
         def restart(nxt):
             fresh = sample_starts(task, s.ctx.bank, s.ctx.phase, k_s, num_envs)

@@ -321,6 +321,17 @@ class WrenchTask:
             done=jp.asarray(True), nan_resets=state.nan_resets + 1, final_phase=state.final_phase)
         return jax.tree.map(lambda a, b: jp.where(state.diverged, a, b), fresh, state)
 
+    def begin_phase(self, state: EnvState, phase: jax.Array) -> EnvState:
+        """Continue from a terminal state of the phase before as a fresh episode of `phase`
+        (what `_advance_phase` does at a boundary), ending when `phase` itself completes."""
+        nut_angle = state.data.qpos[self.idx.nut_qpos]
+        return state.replace(
+            phase=jp.asarray(phase, jp.int32), phase_step=jp.zeros((), jp.int32),
+            final_phase=jp.asarray(phase, jp.int32),
+            nut_angle0=jp.where(phase == ROTATE, nut_angle, state.nut_angle0),
+            done=jp.asarray(False), success=jp.asarray(False), diverged=jp.asarray(False),
+            nan_resets=jp.zeros((), jp.int32))
+
     def _advance_phase(self, state: EnvState) -> EnvState:
         cfg = self.config
         f = self.flags(state)

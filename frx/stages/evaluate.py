@@ -89,8 +89,7 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
             return nxt, chunk, carries, es.phase, key, t + 1
 
         init = (start_state, chunk, carries, jp.full((n,), -1, jp.int32), key, 0)
-        final = jax.lax.while_loop(cond, body, init)[0]
-        return final.success, final.phase, final.nan_resets
+        return jax.lax.while_loop(cond, body, init)[0]  # the final (terminal) env states
 
     return rollout
 
@@ -101,11 +100,13 @@ def _sample(task: WrenchTask, n: int):
 
 
 def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granularities: list[str],
-             episodes: int, seeds: int) -> dict:
-    out = {}
+             episodes: int, seeds: int, scorers: dict | None = None) -> tuple[dict, dict]:
+    """Success [mean, std, per-seed] per granularity, and for each granularity in `scorers`
+    (a function: terminal EnvState batch -> p per env) the mean score over its successes."""
+    out, scores = {}, {}
     for name in granularities:
         first, last = GRANULARITIES[name]
-        rates = []
+        rates, p_sum, p_n = [], 0.0, 0
         for s in range(seeds):
             key = jax.random.PRNGKey(EVAL_SEED_OFFSET + s)
             k_start, k_roll = jax.random.split(key)
@@ -115,22 +116,36 @@ def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granulariti
                 bank = {k: jp.asarray(v) for k, v in banks[first].items()}
                 st = _sample(task, episodes)(bank, jp.asarray(first), k_start)
             st = st.replace(final_phase=jp.full((episodes,), last, jp.int32))
-            success, _, _ = rollout(method, st, k_roll)
-            rates.append(float(np.mean(np.asarray(success))))
+            final = rollout(method, st, k_roll)
+            ok = np.asarray(final.success)
+            rates.append(float(np.mean(ok)))
+            if scorers and name in scorers and ok.any():
+                p = np.asarray(scorers[name](final))
+                p_sum, p_n = p_sum + float(p[ok].sum()), p_n + int(ok.sum())
         out[name] = [float(np.mean(rates)), float(np.std(rates)), rates]
-    return out
+        if scorers and name in scorers:
+            scores[name] = p_sum / p_n if p_n else None
+    return out, scores
 
 
-def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int) -> str:
+def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int,
+          scores: dict[str, dict] | None = None) -> str:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(json.dumps(
-        {"episodes_per_seed": episodes, "seeds": seeds, "success": results}, indent=2))
+        {"episodes_per_seed": episodes, "seeds": seeds, "success": results,
+         "terminal_score": scores or {}}, indent=2))
     cols = list(GRANULARITIES)
     lines = ["| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for m, r in results.items():
         cells = [f"{100 * r[c][0]:.1f} ± {100 * r[c][1]:.1f}" if c in r else "-" for c in cols]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     table = "\n".join(lines) + f"\n\n{episodes} episodes x {seeds} seeds; success in %.\n"
+    if scores:
+        fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+        table += ("\nMean foresight-predictor score of successful terminal states (paper Table III):\n\n"
+                  "| method | GRASP terminals | INSERT terminals |\n|---|---|---|\n"
+                  + "".join(f"| {m} | {fmt(v.get('grasp'))} | {fmt(v.get('insert'))} |\n"
+                            for m, v in scores.items()))
     (out_dir / "table.md").write_text(table)
     return table
 

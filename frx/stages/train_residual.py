@@ -32,12 +32,14 @@ from frx.stages.train_base import load_policy
 
 def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path, flow,
         ppo_cfg: ppo.PPOConfig, warmup_iters: int, iters: int, alpha: float, seed: int,
-        net_sizes: dict, bank_size: int, shaping=None, checkpoint_every: int = 10) -> dict:
+        net_sizes: dict, bank_size: int, shaping=None, checkpoint_every: int = 10,
+        shaping_params=None) -> dict:
     """`bank`: the phase's start states (state_io arrays), resampled to `bank_size`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     policy, base_params = load_policy(task, flow, base_dir)
     bank = {k: jp.asarray(v) for k, v in fixed_size_bank(bank, bank_size, seed).items()}
-    ctx = ResidualContext(base_params, wrist_trunk_params(base_params), bank, jp.asarray(phase, jp.int32))
+    ctx = ResidualContext(base_params, wrist_trunk_params(base_params), bank, jp.asarray(phase, jp.int32),
+                          shaping_params)
     env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping)
     net = residual_net(**net_sizes)
     ts = ppo.init(jax.random.PRNGKey(seed), env, net, ppo_cfg, ctx)

@@ -1,0 +1,75 @@
+"""Artifact manifests: what a stage made, from which config and inputs, with which code.
+
+A stage writes `manifest.json` into its output directory last, after every artifact is in place,
+so a directory without one is unfinished. An output is *fresh* when its manifest exists and its
+config and its inputs' fingerprints equal the current ones; stages skip fresh outputs, which is
+what makes `frx backward` and `make reproduce` re-runnable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+NAME = "manifest.json"
+
+
+def fingerprint(path: Path) -> str:
+    """sha256 of a file, or of a directory's files (names and bytes, in sorted order)."""
+    path = Path(path)
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for f in files:
+        h.update(str(f.relative_to(path) if f != path else f.name).encode())
+        with f.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()[:20]
+
+
+def config_hash(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def code_version() -> str:
+    try:
+        root = Path(__file__).resolve().parents[1]
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def read(out_dir: Path) -> dict | None:
+    f = Path(out_dir) / NAME
+    try:
+        return json.loads(f.read_text()) if f.exists() else None
+    except json.JSONDecodeError:
+        return None  # a corrupt manifest makes the output stale, never trusted
+
+
+def is_fresh(out_dir: Path, stage: str, config: dict, inputs: list[Path]) -> bool:
+    m = read(out_dir)
+    if m is None or m.get("stage") != stage or m.get("config_hash") != config_hash(config):
+        return False
+    try:
+        return m.get("inputs") == {str(p): fingerprint(p) for p in inputs}
+    except FileNotFoundError:
+        return False
+
+
+def write(out_dir: Path, stage: str, config: dict, inputs: list[Path], metrics: dict | None = None,
+          wall_time_s: float | None = None) -> None:
+    out_dir = Path(out_dir)
+    doc = {"stage": stage, "config_hash": config_hash(config), "config": config,
+           "inputs": {str(p): fingerprint(p) for p in inputs}, "code": code_version(),
+           "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_time_s": wall_time_s,
+           "metrics": metrics or {}}
+    tmp = out_dir / (NAME + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=str))
+    os.replace(tmp, out_dir / NAME)

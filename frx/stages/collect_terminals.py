@@ -1,0 +1,78 @@
+"""collect-terminals: successful terminal states of the base policy pi_k^0 (no residual).
+
+From phase-k start states (the expert's bank) the chained bases run until beta_k or the phase
+horizon; the successes are kept with both camera images of their terminal state (Algorithm 2,
+stage 1). These are the states the foresight predictor of boundary k -> k+1 is trained on.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jp
+import numpy as np
+from tqdm import tqdm
+
+from frx.rl.residual_env import sample_starts
+from frx.sim import state_io
+from frx.sim.wrench_task import WrenchTask
+
+SEED_OFFSET = 2_000_029  # start/rollout keys of this stage, apart from training and evaluation
+
+
+def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, batch: int, seed: int,
+        out_dir: Path, max_batches: int = 64, top_up: dict | None = None) -> dict:
+    """phase: 0-based. Rolls batches of `batch` episodes until `keep` successes (or max_batches).
+
+    `top_up` (smoke scale only, where the bases are barely trained): fill a shortfall with the
+    expert's states at the same boundary, counted apart in the metrics."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sample = jax.jit(lambda b, k: sample_starts(task, b, jp.asarray(phase), k, batch))
+    images = jax.jit(jax.vmap(task.images))
+    bank = {k: jp.asarray(v) for k, v in bank.items()}
+    states, third, wrist = [], [], []
+    attempts = successes = nan_resets = 0
+    t0 = time.time()
+    bar = tqdm(total=keep, desc=f"collect-terminals phase {phase + 1}", unit="state")
+    for i in range(max_batches):
+        k_start, k_roll = jax.random.split(jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i))
+        final = rollout(method, sample(bank, k_start), k_roll)
+        ok = np.asarray(final.success)
+        attempts += ok.size
+        successes += int(ok.sum())
+        nan_resets += int(np.asarray(final.nan_resets).sum())
+        if ok.any():
+            imgs = images(final)
+            states.append({k: v[ok] for k, v in state_io.to_arrays(final).items()})
+            third.append(np.asarray(imgs["third"])[ok])
+            wrist.append(np.asarray(imgs["wrist"])[ok])
+        bar.update(min(int(ok.sum()), keep - bar.n))
+        if successes >= keep:
+            break
+    bar.close()
+    from_expert = 0
+    if top_up is not None and successes < keep:
+        from_expert = keep - successes
+        rows = {k: jp.asarray(v) for k, v in top_up.items()}
+        st = jax.jit(lambda b, k: sample_starts(task, b, jp.asarray(phase + 1), k, from_expert))(
+            rows, jax.random.PRNGKey(SEED_OFFSET + seed))
+        imgs = images(st)
+        states.append(state_io.to_arrays(st))
+        third.append(np.asarray(imgs["third"]))
+        wrist.append(np.asarray(imgs["wrist"]))
+        successes += from_expert
+    if not successes:
+        raise RuntimeError(f"the base policy of phase {phase + 1} succeeded in none of {attempts} "
+                           "episodes: no terminal states to keep (train the base longer)")
+    cat = lambda xs: np.concatenate(xs)[:keep]  # noqa: E731
+    state_io.save_arrays(out_dir / "terminals.npz", {k: cat([s[k] for s in states]) for k in states[0]})
+    state_io.save_arrays(out_dir / "images.npz", {"third": cat(third), "wrist": cat(wrist)})
+    metrics = {"phase": phase + 1, "kept": min(successes, keep), "wanted": keep, "attempts": attempts,
+               "base_success_rate": (successes - from_expert) / attempts, "from_expert": from_expert,
+               "nan_resets": nan_resets,
+               "wall_time_s": time.time() - t0}
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics

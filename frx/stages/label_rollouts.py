@@ -1,0 +1,56 @@
+"""label-rollouts: K_rep rollouts of pi_{k+1} (base + trained residual) from every terminal state
+of phase k, all batched on the device; kappa_i = number of successes (Algorithm 2, stage 2)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jp
+import numpy as np
+from tqdm import tqdm
+
+from frx.sim import state_io
+from frx.sim.wrench_task import WrenchTask
+
+SEED_OFFSET = 3_000_017
+
+
+def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int, k_rep: int,
+        batch: int, seed: int, out_dir: Path) -> dict:
+    """next_phase: 0-based phase k+1. `make_rollout(n)` gives the rollout for n envs."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n = terminals["variant"].shape[0]
+    per_batch = max(1, batch // k_rep)  # terminal states per device batch (x k_rep envs)
+    rollout = make_rollout(per_batch * k_rep)
+    template = jax.jit(jax.vmap(task.reset))
+
+    @jax.jit
+    def starts(rows, key):
+        keys = jax.random.split(key, rows["variant"].shape[0])
+        s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, template(keys))
+        # Independent futures: each copy gets its own RNG key (policy sampling, resets).
+        return jax.vmap(lambda st: task.begin_phase(st, jp.asarray(next_phase)))(s.replace(key=keys))
+
+    kappa = np.zeros(n, np.int32)
+    nan_resets = 0
+    t0 = time.time()
+    for i in tqdm(range(0, n, per_batch), desc=f"label-rollouts phase {next_phase}", unit="batch"):
+        idx = np.arange(i, i + per_batch) % n  # the last batch wraps; extra rows are dropped
+        rows = {k: jp.asarray(np.repeat(v[idx], k_rep, axis=0)) for k, v in terminals.items()}
+        key = jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i)
+        k_start, k_roll = jax.random.split(key)
+        final = rollout(method, starts(rows, k_start), k_roll)
+        ok = np.asarray(final.success).reshape(per_batch, k_rep).sum(1)
+        nan_resets += int(np.asarray(final.nan_resets).sum())
+        m = min(per_batch, n - i)
+        kappa[i:i + m] = ok[:m]
+    hist = np.bincount(kappa, minlength=k_rep + 1)
+    state_io.save_arrays(out_dir / "labels.npz", {"kappa": kappa, "k_rep": np.asarray(k_rep)})
+    metrics = {"boundary": f"{next_phase}->{next_phase + 1}", "states": n, "k_rep": k_rep,
+               "mean_label": float(kappa.mean() / k_rep), "kappa_histogram": hist.tolist(),
+               "nan_resets": nan_resets, "wall_time_s": time.time() - t0}
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics

@@ -1,0 +1,74 @@
+"""The foresight predictor: binomial NLL (paper Eq. 7) and calibration on synthetic data."""
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from frx.foresight.calibration import quality
+from frx.foresight.predictor import FitConfig, ForesightPredictor, binomial_nll, fit, predict
+
+
+def test_binomial_nll_and_gradient_match_hand_computation():
+    logits = np.array([-2.0, 0.0, 0.7, 3.0], np.float32)
+    kappa = np.array([0.0, 2.0, 5.0, 4.0], np.float32)
+    k = 5
+    p = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    hand = -np.sum(kappa * np.log(p) + (k - kappa) * np.log(1.0 - p))
+    assert abs(float(binomial_nll(jp.asarray(logits), jp.asarray(kappa), k)) - hand) < 1e-4
+    grad = jax.grad(binomial_nll)(jp.asarray(logits), jp.asarray(kappa), k)
+    np.testing.assert_allclose(np.asarray(grad), k * p - kappa, atol=1e-5)  # d/dz = K p - kappa
+    # Extreme logits stay finite (the logit form never takes log of 0).
+    assert np.isfinite(float(binomial_nll(jp.array([80.0, -80.0]), jp.array([0.0, 5.0]), 5)))
+
+
+def _synthetic(n, rng):
+    """The third view's patch brightness b sets the true success probability p = b; the wrist
+    view is noise. Labels: kappa ~ Binomial(5, p)."""
+    b = rng.uniform(0.05, 0.95, n)
+    third = rng.integers(0, 40, (n, 16, 16, 3)).astype(np.uint8)
+    third[:, 4:12, 4:12, :] = (b * 255).astype(np.uint8)[:, None, None, None]
+    wrist = rng.integers(0, 255, (n, 16, 16, 3)).astype(np.uint8)
+    return {"third": third, "wrist": wrist}, b, rng.binomial(5, b).astype(np.float32)
+
+
+def test_predictor_recovers_known_success_probabilities():
+    rng = np.random.default_rng(0)
+    images, p_true, kappa = _synthetic(2000, rng)
+    net = ForesightPredictor(token=32, heads=2, channels=(8, 16, 16))
+    params = net.init(jax.random.PRNGKey(0), {v: jp.asarray(x[:2]) for v, x in images.items()})
+    params, info = fit(net, params, images, kappa, 5, FitConfig(epochs=20, batch=64, lr=2e-3), seed=0)
+    test = info["split"]["test"]
+    p_hat = predict(net, params, {v: x[test] for v, x in images.items()})
+    q = quality(p_hat, kappa[test], 5)
+    # Stated bounds: ECE under 0.08 against the labels, within 0.08 of the true p on average.
+    assert q["ece"] < 0.08, q
+    assert np.mean(np.abs(p_hat - p_true[test])) < 0.08
+    assert info["curve"][-1]["train_nll"] < info["curve"][0]["train_nll"]
+
+
+def test_quality_metrics_by_hand():
+    q = quality(np.array([0.9, 0.8, 0.2, 0.6]), np.array([5, 3, 0, 1]), 5, bins=2)
+    # labels y = 1, .6, 0, .2 -> success (>= .5): T, T, F, F; predictions >= .5: T, T, F, T
+    assert q["accuracy"] == 0.75 and q["majority"] == 0.5
+    assert abs(q["brier"] - np.mean((np.array([0.9, 0.8, 0.2, 0.6]) - [1, .6, 0, .2]) ** 2)) < 1e-12
+    # bins: [0, .5): p .2 vs y 0 (n 1); [.5, 1]: mean p .7667 vs mean y .6 (n 3)
+    assert abs(q["ece"] - (0.2 + 3 * abs(0.7666667 - 0.6)) / 4) < 1e-6
+
+
+def test_foresight_reward_is_beta_times_p_and_zero_without_success():
+    from frx.rl.residual_env import terminal_reward
+
+    success = jp.array([True, False, True, False])
+    p = jp.array([0.25, 0.9, 0.8, 0.0])
+    rendered = []
+
+    def render():
+        rendered.append(1)
+        return {"third": jp.zeros((4, 2, 2, 3)), "wrist": jp.zeros((4, 2, 2, 3))}
+
+    shaping = lambda params, imgs: params  # noqa: E731  (the "predictor" returns p itself)
+    r = terminal_reward(success, shaping, p, render)
+    np.testing.assert_array_equal(np.asarray(r), np.array([0.25, 0.0, 0.8, 0.0], np.float32))
+    assert np.asarray(terminal_reward(success, None, None, render)).tolist() == [1.0, 0.0, 1.0, 0.0]
+    none = jax.jit(lambda pp: terminal_reward(jp.zeros(4, bool), shaping, pp, render))(p)
+    assert np.asarray(none).tolist() == [0.0] * 4
