@@ -4,9 +4,10 @@
 # its limit still brings back what finished). Steps already done in this machine's run dir (a
 # warm machine keeps the ignored .device/ folder between calls) are skipped.
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
-# Steps: bench (4096 envs + bounds), bench-sizes, bench-dense, demos (paper-scale expert demos = the expert success measurement), base,
-# res1..res3 (train-residual, reward=constant), eval, coupling. SCALE (default paper) and
-# DEADLINE (seconds for the whole call, default 570) are read from the environment.
+# Steps: bench (4096 envs + bounds), bench-sizes, bench-dense, demos (paper-scale expert demos =
+# the expert success measurement), base, res1..res3 (train-residual, reward=constant), backward
+# (Algorithm 1), eval, coupling. SCALE (default paper) and DEADLINE (seconds for the whole call,
+# default 570) are read from the environment.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}
 DEV=$PWD/.device
@@ -56,6 +57,7 @@ for s in "$@"; do
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;
     res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE run_dir="$RUN" ;;
+    backward) step backward "${cli[@]}" backward scale=$SCALE run_dir="$RUN" ;;
     eval) step eval "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ;;
     coupling) step coupling "${cli[@]}" coupling scale=$SCALE run_dir="$RUN" ;;
     *) echo "unknown step $s"; exit 2 ;;
