@@ -27,7 +27,7 @@ video: install
 	$(BIN)/frx video scale=$(SCALE) run_dir=$(RUN_DIR)
 
 # From an empty run directory: demos, base policies, the constant-reward baseline for every
-# phase, backward foresight induction (Algorithm 1), evaluation of all methods. Every stage skips
+# phase, backward foresight induction (Algorithm 1), evaluation of all methods, the report. Every stage skips
 # itself when its outputs are up to date, so an interrupted `make reproduce` resumes.
 reproduce: install
 	$(BIN)/frx collect-demos scale=$(SCALE) run_dir=$(RUN_DIR)
@@ -35,6 +35,7 @@ reproduce: install
 	for k in 1 2 3; do $(BIN)/frx train-residual --phase $$k reward=constant scale=$(SCALE) run_dir=$(RUN_DIR) || exit 1; done
 	$(BIN)/frx backward scale=$(SCALE) run_dir=$(RUN_DIR)
 	$(BIN)/frx evaluate scale=$(SCALE) run_dir=$(RUN_DIR)
+	$(BIN)/frx report scale=$(SCALE) run_dir=$(RUN_DIR)
 
 lint: install
 	$(BIN)/ruff check frx tests

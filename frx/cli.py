@@ -458,6 +458,9 @@ def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
 def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
     """Success of each method at every granularity (E episodes x S seeds, mean +- std), and the
     predictors' mean score on each method's GRASP and INSERT terminal states."""
+    import time
+
+    t0 = time.time()
     cfg = _setup(config, ctx.args, debug)
     import jax
 
@@ -501,6 +504,25 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
         if sc:
             scores[name] = sc
     typer.echo(stage.write(results, run_dir / "eval", episodes, seeds, scores))
+    used = (_base_params(run_dir) + sorted(run_dir.glob("residual/*/phase_*/params"))
+            + sorted(run_dir.glob("predictor/phase_*/params")))
+    _done(cfg, "evaluate", run_dir / "eval", ["task", "camera", "eval", "residual.alpha"], used, {}, t0)
+
+
+@app.command("report", context_settings=_EXTRA)
+def report(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+           out: Path = typer.Option(None, "--out", help="report directory (default RUN_DIR/report)")) -> None:
+    """report.md (Tables I-III beside the paper's, curves, reliability diagrams, wall times) and
+    summary.json, from the run directory's artifacts only."""
+    cfg = _setup(config, ctx.args, debug)
+    from frx.stages import report as stage
+
+    run_dir = Path(cfg.run_dir)
+    _need(run_dir / "eval" / "metrics.json", "evaluate", run_dir)
+    out = out or run_dir / "report"
+    s = stage.write(run_dir, out, str(cfg.scale_name))
+    typer.echo(f"report -> {out / 'report.md'} (+ summary.json); stages took {s['wall_time_s']['total']} s "
+               f"on {s['device']}")
 
 
 def main() -> None:

@@ -45,6 +45,14 @@ def code_version() -> str:
         return "unknown"
 
 
+def device() -> str:
+    """The accelerator the stage ran on (e.g. "NVIDIA H100 80GB HBM3" or "cpu")."""
+    import jax
+
+    d = jax.devices()[0]
+    return getattr(d, "device_kind", d.platform) if d.platform != "cpu" else "cpu"
+
+
 def read(out_dir: Path) -> dict | None:
     f = Path(out_dir) / NAME
     try:
@@ -67,7 +75,7 @@ def write(out_dir: Path, stage: str, config: dict, inputs: list[Path], metrics: 
           wall_time_s: float | None = None) -> None:
     out_dir = Path(out_dir)
     doc = {"stage": stage, "config_hash": config_hash(config), "config": config,
-           "inputs": {str(p): fingerprint(p) for p in inputs}, "code": code_version(),
+           "inputs": {str(p): fingerprint(p) for p in inputs}, "code": code_version(), "device": device(),
            "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_time_s": wall_time_s,
            "metrics": metrics or {}}
     tmp = out_dir / (NAME + ".tmp")

@@ -1,0 +1,159 @@
+"""report: `report.md` (our Tables I-III beside the paper's, learning curves, reliability
+diagrams, label histograms, stage wall times) and `summary.json`, from a run's artifacts only."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import Counter
+from pathlib import Path
+
+from frx import manifest
+from frx.stages.evaluate import GRANULARITIES
+
+# Paper Tables I-III (Isaac Gym, pi0 base), for side-by-side reading; success as fractions.
+PAPER = {
+    "success": {
+        "base_e2e": {"full": (0.549, 0.053)},
+        "base_chained": {"grasp": (0.871, 0.014), "insert": (0.457, 0.061), "rotate": (0.934, 0.030),
+                         "grasp_insert": (0.371, 0.015), "insert_rotate": (0.615, 0.046),
+                         "full": (0.414, 0.033)},
+        "residual": {"grasp": (0.984, 0.006), "insert": (0.922, 0.011), "rotate": (0.992, 0.006),
+                     "grasp_insert": (0.555, 0.034), "insert_rotate": (0.834, 0.032),
+                     "full": (0.545, 0.036)},
+        "foresight": {"grasp": (0.957, 0.033), "insert": (0.914, 0.006), "rotate": (0.998, 0.004),
+                      "grasp_insert": (0.873, 0.013), "insert_rotate": (0.918, 0.033),
+                      "full": (0.856, 0.039)},
+    },
+    "predictor": {"grasp_insert": {"accuracy": 0.862, "majority": 0.739},
+                  "insert_rotate": {"accuracy": 0.939, "majority": 0.904}},
+    "terminal_score": {"base": {"grasp": 0.64, "insert": 0.97}, "residual": {"grasp": 0.32, "insert": 0.86},
+                       "foresight": {"grasp": 0.73, "insert": 0.91}},
+}
+BOUNDARIES = {1: "grasp_insert", 2: "insert_rotate"}
+SCORE_METHODS = {"base_chained": "base", "residual": "residual", "foresight": "foresight"}
+
+
+def _json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def summarize(run_dir: Path, scale: str) -> dict:
+    manifests = {str(p.parent.relative_to(run_dir)): manifest.read(p.parent)
+                 for p in sorted(run_dir.rglob(manifest.NAME))}
+    manifests = {k: v for k, v in manifests.items() if v}
+    walls = {k: round(float(v["wall_time_s"]), 1) for k, v in manifests.items() if v.get("wall_time_s")}
+    walls["total"] = round(sum(walls.values()), 1)
+    pick = lambda field: Counter(v.get(field, "unknown") for v in manifests.values()).most_common(1)  # noqa: E731
+    ev = _json(run_dir / "eval" / "metrics.json") or {"success": {}, "terminal_score": {}}
+    success = {m: {g: r[:2] for g, r in grans.items()} for m, grans in ev["success"].items()}
+    predictor = {}
+    for k, name in BOUNDARIES.items():
+        m = _json(run_dir / "predictor" / f"phase_{k}" / "metrics.json")
+        if m:
+            predictor[name] = {x: m["test"][x] for x in ("accuracy", "majority", "brier", "ece", "n_test")}
+    scores = {SCORE_METHODS[m]: v for m, v in ev.get("terminal_score", {}).items() if m in SCORE_METHODS}
+    device, commit = (pick("device") or [("unknown",)])[0][0], (pick("code") or [("unknown",)])[0][0]
+    return {"device": device, "commit": commit,
+            "scale": scale, "wall_time_s": walls, "episodes_per_seed": ev.get("episodes_per_seed"),
+            "seeds": ev.get("seeds"), "success": success, "predictor": predictor, "terminal_score": scores}
+
+
+def _curves_png(run_dir: Path, path: Path) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), sharey=True)
+    drew = False
+    for k, ax in zip((1, 2, 3), axes, strict=True):
+        for reward, style in (("constant", "-"), ("foresight", "--")):
+            f = run_dir / "residual" / reward / f"phase_{k}" / "curve.csv"
+            if f.exists():
+                rows = list(csv.DictReader(f.open()))
+                ax.plot([int(r["iteration"]) for r in rows], [float(r["success_rate"]) for r in rows], style,
+                        label=f"reward={reward}")
+                drew = True
+        ax.set(title=f"phase {k}", xlabel="PPO iteration")
+        if ax.lines:
+            ax.legend(fontsize=8)
+    axes[0].set_ylabel("rollout success (reward)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drew
+
+
+def _labels_png(run_dir: Path, path: Path) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
+    drew = False
+    for k, ax in zip((1, 2), axes, strict=True):
+        m = _json(run_dir / "labels" / f"phase_{k}" / "metrics.json")
+        if m:
+            ax.bar(range(len(m["kappa_histogram"])), m["kappa_histogram"])
+            ax.set(title=f"labels {BOUNDARIES[k]} (mean {m['mean_label']:.2f})",
+                   xlabel=f"kappa (successes of {m['k_rep']})", ylabel="terminal states")
+            drew = True
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drew
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x[0]:.1f} ± {100 * x[1]:.1f}"
+
+
+def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = summarize(run_dir, scale)
+    (out_dir / "summary.json").write_text(json.dumps(s, indent=2))
+    cols = list(GRANULARITIES)
+    lines = [f"# frx report: {run_dir}", "",
+             f"Device: {s['device']}; commit: {s['commit']}; scale: {s['scale']}; "
+             f"{s['episodes_per_seed']} episodes x {s['seeds']} seeds. Ours first, the paper's "
+             "(Isaac Gym, pi0) in brackets.", "",
+             "## Success rates (%) (paper Table II)", "",
+             "| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for m in PAPER["success"]:
+        ours, paper = s["success"].get(m, {}), PAPER["success"][m]
+        cells = [f"{_pct(ours.get(c))} [{_pct(paper.get(c))}]" if (c in ours or c in paper) else "-"
+                 for c in cols]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    lines += ["", "## Foresight predictors, held-out (paper Table I)", "",
+              "| boundary | accuracy | majority baseline | Brier | ECE | n_test |",
+              "|---|---|---|---|---|---|"]
+    for name in BOUNDARIES.values():
+        q, p = s["predictor"].get(name), PAPER["predictor"][name]
+        if q:
+            lines.append(f"| {name} | {q['accuracy']:.3f} [{p['accuracy']:.3f}] | {q['majority']:.3f} "
+                         f"[{p['majority']:.3f}] | {q['brier']:.4f} | {q['ece']:.4f} | {q['n_test']} |")
+        else:
+            lines.append(f"| {name} | not trained | | | | |")
+    lines += ["", "## Mean predictor score of terminal states (paper Table III)", "",
+              "| method | GRASP terminal | INSERT terminal |", "|---|---|---|"]
+    fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+    for m, p in PAPER["terminal_score"].items():
+        o = s["terminal_score"].get(m, {})
+        lines.append(f"| {m} | {fmt(o.get('grasp'))} [{p['grasp']:.2f}] | {fmt(o.get('insert'))} "
+                     f"[{p['insert']:.2f}] |")
+    lines += ["", "## Plots", ""]
+    if _curves_png(run_dir, out_dir / "learning_curves.png"):
+        lines.append("![learning curves](learning_curves.png)")
+    if _labels_png(run_dir, out_dir / "labels.png"):
+        lines.append("![label histograms](labels.png)")
+    for k in (1, 2):
+        png = run_dir / "predictor" / f"phase_{k}" / "reliability.png"
+        if png.exists():
+            (out_dir / f"reliability_{k}.png").write_bytes(png.read_bytes())
+            lines.append(f"![reliability {BOUNDARIES[k]}](reliability_{k}.png)")
+    lines += ["", "## Stage wall times (s)", "", "| stage | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in s["wall_time_s"].items()]
+    (out_dir / "report.md").write_text("\n".join(lines) + "\n")
+    return s
