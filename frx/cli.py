@@ -525,6 +525,19 @@ def report(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
                f"on {s['device']}")
 
 
+@app.command("status")
+def status(run_dir: Path = typer.Argument(..., help="a run directory"),
+           as_json: bool = typer.Option(False, "--json", help="machine-readable rows")) -> None:
+    """The stage graph of a run: one line per artifact (done / stale / partial / missing)."""
+    from frx.stages import status as stage
+
+    if not run_dir.is_dir():
+        typer.echo(f"frx: error: run directory {run_dir} does not exist", err=True)
+        raise typer.Exit(2)
+    rs = stage.rows(run_dir)
+    typer.echo(json.dumps(rs, indent=2) if as_json else stage.table(rs))
+
+
 def main() -> None:
     # MJX prints a note about optional Warp backends at import; keep stdout for our output.
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")

@@ -1,0 +1,63 @@
+"""status: the stage graph of a run directory, one row per artifact.
+
+done: its manifest exists and every input still has the fingerprint it was made from;
+stale: made, but an input changed since (re-run that stage; `backward` does it);
+partial: started, not finished (no manifest yet; train-residual shows its checkpointed progress);
+missing: not started.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from frx import checkpoints, manifest
+
+# (phase, stage, directory) in pipeline order; phase None = not tied to one phase.
+GRAPH = [(None, "collect-demos", "demos"), (None, "train-base", "base")]
+GRAPH += [(k, "train-residual constant", f"residual/constant/phase_{k}") for k in (1, 2, 3)]
+for _k in (2, 1):
+    GRAPH += [(_k, "collect-terminals", f"terminals/phase_{_k}"),
+              (_k, "label-rollouts", f"labels/phase_{_k}"), (_k, "fit-predictor", f"predictor/phase_{_k}"),
+              (_k, "train-residual foresight", f"residual/foresight/phase_{_k}")]
+GRAPH += [(None, "evaluate", "eval")]
+
+
+def _metric(m: dict) -> str:
+    metrics = m.get("metrics") or {}
+    for key in ("full", "final_success", "accuracy", "mean_label", "base_success_rate"):
+        if metrics.get(key) is not None:
+            return f"{key} {metrics[key]:.3f}"
+    return ""
+
+
+def rows(run_dir: Path) -> list[dict]:
+    out = []
+    for phase, stage, rel in GRAPH:
+        d = run_dir / rel
+        m = manifest.read(d)
+        row = {"phase": phase, "stage": stage, "path": rel, "state": "missing", "metric": "", "wall_s": None}
+        if m is not None:
+            stale = []
+            for p, fp in m.get("inputs", {}).items():
+                try:
+                    if manifest.fingerprint(Path(p)) != fp:
+                        stale.append(p)
+                except FileNotFoundError:
+                    stale.append(p)
+            row.update(state="stale" if stale else "done", metric=_metric(m), wall_s=m.get("wall_time_s"),
+                       changed_inputs=stale)
+        elif d.exists() and any(d.iterdir()):
+            row["state"] = "partial"
+            meta = checkpoints.load_meta(d / "ckpt") if (d / "ckpt").exists() else None
+            if meta:
+                row["metric"] = f"{len(meta['rows'])} iterations checkpointed"
+        out.append(row)
+    return out
+
+
+def table(rs: list[dict]) -> str:
+    lines = [f"{'phase':>5}  {'stage':<26} {'state':<8} {'key metric':<28} {'wall':>8}"]
+    for r in rs:
+        wall = f"{r['wall_s']:.0f}s" if r["wall_s"] else ""
+        lines.append(f"{r['phase'] or '-':>5}  {r['stage']:<26} {r['state']:<8} {r['metric']:<28} {wall:>8}")
+    return "\n".join(lines)
