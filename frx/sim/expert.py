@@ -167,15 +167,17 @@ class Expert:
     # -------------------------------------------------------------- ROTATE
     def _rotate(self, state: EnvState, p: Perturbation) -> jax.Array:
         task, cfg = self.task, self.config
-        bolt = state.bolt_pos
-        tcp_pos, _ = task.tcp_pose(state)
-        wpos, _ = task.wrench_pose(state.data)
-        # Swing the commanded pose counter-clockwise about the bolt axis while holding the slot
-        # at the engagement depth `insert_depth` (minus an optional press).
-        dq = _yaw_quat(cfg.rotate_rate)
-        arm = state.target_pos - bolt
-        goal = bolt + bmath.rotate(arm, dq)
-        seat_z = self._seat_z(state, p.insert_depth)
-        goal = goal.at[2].set(tcp_pos[2] + (seat_z - wpos[2]) - cfg.press)
-        goal_quat = bmath.quat_mul(dq, state.target_quat)
-        return _pose_action(state, goal, goal_quat, 1.0, cfg.max_speed, cfg)
+        tcp_pos, tcp_quat = task.tcp_pose(state)
+        wpos, wquat = task.wrench_pose(state.data)
+        # Each step: the slot centred on the bolt axis at the engagement depth `insert_depth`
+        # (minus an optional press), its yaw `rotate_rate` past the wrench's actual yaw, through
+        # the actual grasp. Re-centring every step keeps the jaws from jamming radially, and a
+        # goal taken from the actual yaw cannot wind up ahead of a stalled nut.
+        rel_pos = bmath.inv_rotate(wpos - tcp_pos, tcp_quat)
+        rel_quat = bmath.quat_mul(bmath.quat_inv(tcp_quat), wquat)
+        goal_wquat = _yaw_quat(_yaw_of(wquat) + cfg.rotate_rate)
+        goal_hquat = bmath.quat_mul(goal_wquat, bmath.quat_inv(rel_quat))
+        seat = self._seat_z(state, p.insert_depth) - cfg.press
+        slot = jp.array([state.bolt_pos[0], state.bolt_pos[1], seat])
+        goal = slot - bmath.rotate(rel_pos, goal_hquat)
+        return _pose_action(state, goal, goal_hquat, 1.0, cfg.max_speed, cfg)
