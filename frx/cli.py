@@ -298,6 +298,17 @@ def _phase_args(ctx, phase):
 PHASE = typer.Option(None, "--phase", help="1..3 (same as phase=)")
 
 
+def _rollout_parts(cfg, task, run_dir: Path):
+    """The trained bases, the residual network and a rollout factory (n envs -> rollout), as
+    collect-terminals and label-rollouts both need them."""
+    from frx.stages import evaluate as ev
+    from frx.stages.methods import load_bases
+
+    policy, bases = load_bases(task, _flow(cfg), run_dir)
+    net = ev.residual_net(**_net_sizes(cfg))
+    return bases, net, lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n)
+
+
 @app.command("collect-terminals", context_settings=_EXTRA)
 def collect_terminals(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         phase: int = PHASE, force: bool = FORCE) -> None:
@@ -308,24 +319,23 @@ def collect_terminals(ctx: typer.Context, config: str = CONFIG, debug: bool = DE
     k = _phase_below_last(cfg)
     from frx.sim import state_io
     from frx.stages import collect_terminals as stage
-    from frx.stages import evaluate as ev
-    from frx.stages.methods import chained, load_bases
+    from frx.stages.methods import chained
 
-    run_dir, task, f = Path(cfg.run_dir), make_task(cfg), cfg.foresight
-    policy, bases = load_bases(task, _flow(cfg), run_dir)
-    net = ev.residual_net(**_net_sizes(cfg))
+    run_dir, f = Path(cfg.run_dir), cfg.foresight
     names = ("start_grasp", "start_insert", "start_rotate")
     bank_path = run_dir / "demos" / f"{names[k - 1]}.npz"
     _need(bank_path, "collect-demos", run_dir)
-    top_up = state_io.load(run_dir / "demos" / f"{names[k]}.npz") if f.top_up_with_expert else None
     out, t0 = run_dir / "terminals" / f"phase_{k}", time.time()
     keys = ["task", "camera", "base", "residual.alpha", "foresight.terminals", "foresight.batch",
             "foresight.max_batches", "foresight.top_up_with_expert", "phase", "seed"]
     inputs = _base_params(run_dir) + [bank_path]
     if _fresh(cfg, "collect-terminals", out, keys, inputs, force):
         return
-    rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), int(f.batch))
-    m = stage.run(task, rollout, chained(bases, None, task, net), state_io.load(bank_path), k - 1,
+    task = make_task(cfg)
+    bases, net, make_rollout = _rollout_parts(cfg, task, run_dir)
+    top_up = state_io.load(run_dir / "demos" / f"{names[k]}.npz") if f.top_up_with_expert else None
+    m = stage.run(task, make_rollout(int(f.batch)), chained(bases, None, task, net), state_io.load(bank_path),
+                  k - 1,
                   int(f.terminals), int(f.batch), int(cfg.seed), out,
                   max_batches=int(f.max_batches), top_up=top_up)
     _done(cfg, "collect-terminals", out, keys, inputs, m, t0)
@@ -343,26 +353,24 @@ def label_rollouts(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     cfg = _setup(config, _phase_args(ctx, phase), debug)
     k = _phase_below_last(cfg)
     from frx.sim import state_io
-    from frx.stages import evaluate as ev
     from frx.stages import label_rollouts as stage
-    from frx.stages.methods import chained, load_bases, load_residual, residual_dir, zero_residual
+    from frx.stages.methods import chained, load_residual, residual_dir, zero_residual
 
-    run_dir, task, f = Path(cfg.run_dir), make_task(cfg), cfg.foresight
+    run_dir, f = Path(cfg.run_dir), cfg.foresight
     tdir = run_dir / "terminals" / f"phase_{k}"
     _need(tdir / "terminals.npz", f"collect-terminals --phase {k}", run_dir)
-    policy, bases = load_bases(task, _flow(cfg), run_dir)
-    net = ev.residual_net(**_net_sizes(cfg))
     # pi_{k+1}: its own foresight residual where there is a phase after it, else constant.
     reward = "foresight" if k + 1 < 3 else "constant"
-    residuals = [zero_residual(task, net)] * 3
-    residuals[k] = load_residual(task, net, run_dir, reward, k + 1)
-    make = lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n)  # noqa: E731
     out, t0 = run_dir / "labels" / f"phase_{k}", time.time()
     keys = ["task", "camera", "base", "residual", "foresight.k_rep", "foresight.label_batch", "phase", "seed"]
     inputs = _base_params(run_dir) + [tdir / "terminals.npz",
                                       residual_dir(run_dir, reward, k + 1) / "params"]
     if _fresh(cfg, "label-rollouts", out, keys, inputs, force):
         return
+    task = make_task(cfg)
+    bases, net, make = _rollout_parts(cfg, task, run_dir)
+    residuals = [zero_residual(task, net)] * 3
+    residuals[k] = load_residual(task, net, run_dir, reward, k + 1)
     m = stage.run(task, make, chained(bases, tuple(residuals), task, net),
                   state_io.load(tdir / "terminals.npz"), k, int(f.k_rep), int(f.label_batch),
                   int(cfg.seed), out)
