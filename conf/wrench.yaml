@@ -60,6 +60,9 @@ foresight:       # collect-terminals, label-rollouts, fit-predictor (paper Sec. 
   heads: 4
   init: base             # predictor trunks start from the base encoder (base) or from scratch
 
+eval:            # episodes and seeds come from the scale preset
+  granularities: all   # or a list of grasp, insert, rotate, grasp_insert, insert_rotate, full
+
 ppo:
   rollout_len: 64
   epochs: 4

@@ -462,6 +462,15 @@ def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         typer.echo(f"backward: done in {time.time() - t0:.0f}s -> {cfg.run_dir}")
 
 
+def _granularities(cfg) -> list[str]:
+    """`eval.granularities` (validated by frx.config), in Table II's order."""
+    from frx.stages.evaluate import GRANULARITIES
+
+    g = cfg.eval.granularities
+    g = list(GRANULARITIES) if g == "all" else ([g] if isinstance(g, str) else list(g))
+    return [k for k in GRANULARITIES if k in g]
+
+
 @app.command("evaluate", context_settings=_EXTRA)
 def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
     """Success of each method at every granularity (E episodes x S seeds, mean +- std), and the
@@ -482,9 +491,9 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     banks = stage.banks_from(run_dir)
     episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
     net = stage.residual_net(**_net_sizes(cfg))
-    rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
-    all_g = list(stage.GRANULARITIES)
-    methods = {"base_e2e": (end_to_end(bases, task, net), ["full"]),
+    rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes * seeds)
+    all_g = _granularities(cfg)
+    methods = {"base_e2e": (end_to_end(bases, task, net), [g for g in all_g if g == "full"]),
                "base_chained": (chained(bases, None, task, net), all_g)}
     have = lambda reward, ks: all((residual_dir(run_dir, reward, k) / "params").exists() for k in ks)  # noqa: E731
     if have("constant", (1, 2, 3)):
@@ -505,15 +514,40 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
             like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
             pp, f = checkpoints.load(pdir / "params", like), jax.jit(fit_predictor.shaping(net_p))
             scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
-    results, scores = {}, {}
-    for name, (method, grans) in methods.items():
-        results[name], sc = stage.evaluate(task, rollout, method, banks, grans, episodes, seeds,
-                                           scorers if name != "base_e2e" else None)
-        if sc:
-            scores[name] = sc
-    typer.echo(stage.write(results, run_dir / "eval", episodes, seeds, scores))
     used = (_base_params(run_dir) + sorted(run_dir.glob("residual/*/phase_*/params"))
             + sorted(run_dir.glob("predictor/phase_*/params")))
+    # Each (method, granularity) result is kept as soon as it is measured, keyed by everything
+    # it depends on, so a re-run after a pre-emption picks up where the last one stopped.
+    from tqdm import tqdm
+
+    from frx import manifest
+
+    partial = run_dir / "eval" / "partial.json"
+    key = manifest.config_hash({"config": _conf(cfg, ["task", "camera", "eval.episodes", "eval.seeds",
+                                                      "residual.alpha"]),
+                                "inputs": {str(p): manifest.fingerprint(p) for p in used}})
+    kept = json.loads(partial.read_text()) if partial.exists() else {}
+    kept = kept if kept.get("key") == key else {"key": key, "results": {}}
+    results, scores = {}, {}
+    bar = tqdm(total=sum(len(g) for _, g in methods.values()), desc="evaluate", unit="granularity")
+    for name, (method, grans) in methods.items():
+        def on_result(g, res, score, name=name):
+            kept["results"].setdefault(name, {})[g] = [res, score]
+            partial.parent.mkdir(parents=True, exist_ok=True)
+            tmp = partial.with_suffix(".tmp")
+            tmp.write_text(json.dumps(kept))
+            os.replace(tmp, partial)
+            bar.set_postfix_str(f"{name}/{g} {100 * res[0]:.1f}%")
+            bar.update(1)
+        done = {g: tuple(v) for g, v in kept["results"].get(name, {}).items()}
+        bar.update(len([g for g in grans if g in done]))
+        results[name], sc = stage.evaluate(task, rollout, method, banks, grans, episodes, seeds,
+                                           scorers if name != "base_e2e" else None,
+                                           done=done, on_result=on_result)
+        if sc:
+            scores[name] = sc
+    bar.close()
+    typer.echo(stage.write(results, run_dir / "eval", episodes, seeds, scores))
     _done(cfg, "evaluate", run_dir / "eval", ["task", "camera", "eval", "residual.alpha"], used, {}, t0)
 
 

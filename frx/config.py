@@ -7,6 +7,8 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 
+# Table II's columns; the evaluate stage defines what each one means.
+GRANULARITIES = ("grasp", "insert", "rotate", "grasp_insert", "insert_rotate", "full")
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
@@ -55,6 +57,10 @@ def validate(cfg: DictConfig) -> None:
            cfg.residual.checkpoint_every)
     _check(cfg.eval.episodes > 0 and cfg.eval.seeds > 0, "eval.episodes/seeds", "> 0",
            f"{cfg.eval.episodes}/{cfg.eval.seeds}")
+    g = cfg.eval.granularities
+    g = [g] if isinstance(g, str) else list(g)
+    _check(g == ["all"] or (g and set(g) <= set(GRANULARITIES)), "eval.granularities",
+           f"all or a list from {list(GRANULARITIES)}", g)
     _check(cfg.base.steps > 0 and cfg.base.batch > 0, "base.steps/batch", "> 0",
            f"{cfg.base.steps}/{cfg.base.batch}")
 

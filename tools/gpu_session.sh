@@ -6,7 +6,7 @@
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
 # Steps: bench (4096 envs + bounds), bench-sizes, bench-dense, demos (paper-scale expert demos =
 # the expert success measurement), base, res1..res3 (train-residual, reward=constant), backward
-# (Algorithm 1), eval, coupling. SCALE (default paper) and DEADLINE (seconds for the whole call,
+# (Algorithm 1), eval, eval-all, coupling. RES_ARGS / EVAL_ARGS add overrides to those stages. SCALE (default paper) and DEADLINE (seconds for the whole call,
 # default 570) are read from the environment.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}
@@ -56,9 +56,13 @@ for s in "$@"; do
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;
-    res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE run_dir="$RUN" ;;
+    res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE \
+             run_dir="$RUN" ${RES_ARGS:-} ;;
     backward) step backward "${cli[@]}" backward scale=$SCALE run_dir="$RUN" ;;
-    eval) step eval "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ;;
+    # eval: EVAL_ARGS may narrow eval.granularities; eval-all then measures the rest (each
+    # (method, granularity) result is kept as it lands, so the two share the finished ones).
+    eval) step eval "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ;;
+    eval-all) step eval-all "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ;;
     coupling) step coupling "${cli[@]}" coupling scale=$SCALE run_dir="$RUN" ;;
     *) echo "unknown step $s"; exit 2 ;;
   esac || break

@@ -99,32 +99,49 @@ def _sample(task: WrenchTask, n: int):
     return jax.jit(lambda bank, phase, key: sample_starts(task, bank, phase, key, n))
 
 
+def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int, seeds: int):
+    """E x S start states, seed-major: seed s's episodes come from its own evaluation key."""
+    parts = []
+    for s in range(seeds):
+        k_start = jax.random.PRNGKey(EVAL_SEED_OFFSET + s)
+        if first == GRASP:  # from reset, with evaluation-only keys
+            parts.append(task.batched.reset(jax.random.split(k_start, episodes)))
+        else:  # oracle init: the expert's own states at the boundary
+            bank = {k: jp.asarray(v) for k, v in banks[first].items()}
+            parts.append(_sample(task, episodes)(bank, jp.asarray(first), k_start))
+    st = jax.tree.map(lambda *x: jp.concatenate(x), *parts)
+    return st.replace(final_phase=jp.full((episodes * seeds,), last, jp.int32))
+
+
 def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granularities: list[str],
-             episodes: int, seeds: int, scorers: dict | None = None) -> tuple[dict, dict]:
+             episodes: int, seeds: int, scorers: dict | None = None,
+             done: dict | None = None, on_result=None) -> tuple[dict, dict]:
     """Success [mean, std, per-seed] per granularity, and for each granularity in `scorers`
-    (a function: terminal EnvState batch -> p per env) the mean score over its successes."""
-    out, scores = {}, {}
+    (a function: terminal EnvState batch -> p per env) the mean score over its successes.
+
+    All S seeds run as one batch of E x S envs (`rollout` is built for that size): one device
+    program per granularity instead of S, and wider batches use the GPU far better. `done`
+    holds granularities measured earlier ({name: (rates, score)}, skipped); `on_result(name,
+    rates, score)` is called after each one, so an interrupted evaluation loses at most one."""
+    out, scores, done = {}, {}, done or {}
     for name in granularities:
-        first, last = GRANULARITIES[name]
-        rates, p_sum, p_n = [], 0.0, 0
-        for s in range(seeds):
-            key = jax.random.PRNGKey(EVAL_SEED_OFFSET + s)
-            k_start, k_roll = jax.random.split(key)
-            if first == GRASP:  # from reset, with evaluation-only keys
-                st = task.batched.reset(jax.random.split(k_start, episodes))
-            else:  # oracle init: the expert's own states at the boundary
-                bank = {k: jp.asarray(v) for k, v in banks[first].items()}
-                st = _sample(task, episodes)(bank, jp.asarray(first), k_start)
-            st = st.replace(final_phase=jp.full((episodes,), last, jp.int32))
-            final = rollout(method, st, k_roll)
-            ok = np.asarray(final.success)
-            rates.append(float(np.mean(ok)))
+        if name in done:
+            res, score = done[name]
+        else:
+            first, last = GRANULARITIES[name]
+            st = _starts(task, banks, first, last, episodes, seeds)
+            final = rollout(method, st, jax.random.PRNGKey(EVAL_SEED_OFFSET - 1 - first))
+            ok = np.asarray(final.success).reshape(seeds, episodes)
+            rates = [float(r) for r in ok.mean(axis=1)]
+            res, score = [float(np.mean(rates)), float(np.std(rates)), rates], None
             if scorers and name in scorers and ok.any():
-                p = np.asarray(scorers[name](final))
-                p_sum, p_n = p_sum + float(p[ok].sum()), p_n + int(ok.sum())
-        out[name] = [float(np.mean(rates)), float(np.std(rates)), rates]
+                p = np.asarray(scorers[name](final)).reshape(seeds, episodes)
+                score = float(p[ok].mean())
+            if on_result:
+                on_result(name, res, score)
+        out[name] = res
         if scorers and name in scorers:
-            scores[name] = p_sum / p_n if p_n else None
+            scores[name] = score
     return out, scores
 
 
