@@ -436,9 +436,24 @@ def backward_plan(n_phases: int = 3) -> list[list[str]]:
     return plan
 
 
+def _run_in_process(args: list[str]) -> int:
+    """One stage command inside this process (its compiled programs stay in memory for the next
+    stage); the exit code a subprocess would have given."""
+    try:
+        r = app(args, standalone_mode=False)
+    except FileNotFoundError as e:  # a missing upstream artifact, as main() reports it
+        if "--debug" in args:
+            raise
+        typer.echo(f"frx: error: {e}", err=True)
+        return 2
+    return r if isinstance(r, int) else 0
+
+
 @app.command("backward", context_settings=_EXTRA)
 def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
-             plan_only: bool = typer.Option(False, "--plan", help="print the stages, run nothing")) -> None:
+             plan_only: bool = typer.Option(False, "--plan", help="print the stages, run nothing"),
+             isolate: bool = typer.Option(False, "--isolate",
+                                          help="run each stage in its own process")) -> None:
     """Backward foresight induction (Algorithm 1), k = K..1, through the stage artifacts.
     Re-running it after completion does no work; an interrupted stage resumes."""
     import subprocess
@@ -453,11 +468,12 @@ def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         typer.echo(f"backward [{i}/{len(plan)}] frx {' '.join(cmd)}")
         if plan_only:
             continue
-        r = subprocess.run([sys.executable, "-m", "frx.cli", *cmd])
-        if r.returncode != 0:
+        rc = (subprocess.run([sys.executable, "-m", "frx.cli", *cmd]).returncode if isolate
+              else _run_in_process(cmd))
+        if rc != 0:
             typer.echo(f"frx: error: backward stopped at stage {i} (`frx {' '.join(stage_args)}`, exit "
-                       f"{r.returncode}); fix it and re-run backward: finished stages are skipped", err=True)
-            raise typer.Exit(r.returncode)
+                       f"{rc}); fix it and re-run backward: finished stages are skipped", err=True)
+            raise typer.Exit(rc)
     if not plan_only:
         typer.echo(f"backward: done in {time.time() - t0:.0f}s -> {cfg.run_dir}")
 

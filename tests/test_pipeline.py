@@ -1,5 +1,6 @@
-"""The stages end to end at smoke scale, as a user runs them (same code paths, tiny counts):
-collect-demos -> train-base -> train-residual (phases 1..3, reward=constant) -> evaluate."""
+"""The stages end to end at smoke scale, as `make reproduce SCALE=smoke` runs them (same code
+paths, tiny counts): collect-demos -> train-base -> train-residual (phases 1..3, reward=constant)
+-> backward (Algorithm 1 with foresight) -> evaluate (all four methods) -> report."""
 
 import json
 import subprocess
@@ -54,13 +55,51 @@ def test_train_residual(run_dir, phase):
     assert (out / "params").is_dir()
 
 
+def test_backward(run_dir):
+    r = _frx("backward", f"run_dir={run_dir}")
+    for k in (1, 2):
+        q = json.loads((run_dir / "predictor" / f"phase_{k}" / "metrics.json").read_text())["test"]
+        assert 0.0 <= q["accuracy"] <= 1.0 and 0.0 <= q["brier"] <= 1.0 and q["n_test"] >= 1
+        assert (run_dir / "predictor" / f"phase_{k}" / "reliability.png").stat().st_size > 0
+        labels = json.loads((run_dir / "labels" / f"phase_{k}" / "metrics.json").read_text())
+        assert labels["k_rep"] == 2
+        rows = (run_dir / "residual" / "foresight" / f"phase_{k}" / "curve.csv").read_text().splitlines()
+        assert len(rows) == 1 + 2 and (run_dir / "residual" / "foresight" / f"phase_{k}" / "params").is_dir()
+    # The upstream stages were done by the tests above: backward found them up to date.
+    assert r.stdout.count("skipped") >= 3, r.stdout
+    # Re-running after completion does no work: every one of its 11 stages skips itself.
+    stamps = {p: p.stat().st_mtime_ns for p in run_dir.rglob("manifest.json")}
+    again = _frx("backward", f"run_dir={run_dir}")
+    assert again.stdout.count("up to date") == 11, again.stdout
+    assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("manifest.json")} == stamps
+
+
 def test_evaluate(run_dir):
     r = _frx("evaluate", f"run_dir={run_dir}")
     m = json.loads((run_dir / "eval" / "metrics.json").read_text())
-    assert set(m["success"]) == {"base_e2e", "base_chained", "residual"}
+    assert set(m["success"]) == {"base_e2e", "base_chained", "residual", "foresight"}
     assert set(m["success"]["base_chained"]) == {"grasp", "insert", "rotate", "grasp_insert",
                                                   "insert_rotate", "full"}
     for method in m["success"].values():
         for mean, std, per_seed in method.values():
             assert 0.0 <= mean <= 1.0 and std >= 0.0 and len(per_seed) == 1
-    assert "| residual |" in r.stdout
+    # Table III: the predictors scored the terminal states of every chained method.
+    assert set(m["terminal_score"]) == {"base_chained", "residual", "foresight"}
+    assert "| foresight |" in r.stdout and "Table III" in r.stdout
+    # Each (method, granularity) result was kept as it landed; a re-run measures nothing again.
+    kept = json.loads((run_dir / "eval" / "partial.json").read_text())["results"]
+    assert sum(len(v) for v in kept.values()) == 1 + 3 * 6
+    again = json.loads(_frx("evaluate", f"run_dir={run_dir}") and (run_dir / "eval" / "metrics.json").read_text())
+    assert again["success"] == m["success"]
+
+
+def test_report(run_dir):
+    _frx("report", f"run_dir={run_dir}")
+    s = json.loads((run_dir / "report" / "summary.json").read_text())
+    assert s["scale"] == "smoke" and s["seeds"] == 1 and s["episodes_per_seed"] == 2
+    assert set(s["success"]) == {"base_e2e", "base_chained", "residual", "foresight"}
+    assert set(s["predictor"]) == {"grasp_insert", "insert_rotate"}
+    assert s["wall_time_s"]["total"] == pytest.approx(
+        sum(v for k, v in s["wall_time_s"].items() if k != "total"))
+    md = (run_dir / "report" / "report.md").read_text()
+    assert "85.6" in md  # the paper's full-task foresight number sits beside ours
