@@ -500,27 +500,45 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     from frx import checkpoints
     from frx.stages import evaluate as stage
     from frx.stages import fit_predictor
-    from frx.stages.methods import chained, end_to_end, load_bases, load_residual, residual_dir
+    from frx.stages import methods as m
 
     run_dir, task = Path(cfg.run_dir), make_task(cfg)
-    policy, bases = load_bases(task, _flow(cfg), run_dir)
+    policy, bases = m.load_bases(task, _flow(cfg), run_dir)
     banks = stage.banks_from(run_dir)
     episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
     net = stage.residual_net(**_net_sizes(cfg))
     rollout = stage.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes * seeds)
     all_g = _granularities(cfg)
-    methods = {"base_e2e": (end_to_end(bases, task, net), [g for g in all_g if g == "full"]),
-               "base_chained": (chained(bases, None, task, net), all_g)}
-    have = lambda reward, ks: all((residual_dir(run_dir, reward, k) / "params").exists() for k in ks)  # noqa: E731
-    if have("constant", (1, 2, 3)):
-        res = tuple(load_residual(task, net, run_dir, "constant", k) for k in (1, 2, 3))
-        methods["residual"] = (chained(bases, res, task, net), all_g)
-        if have("foresight", (1, 2)):  # ROTATE has no next phase: its residual is the constant one
-            fs = tuple(load_residual(task, net, run_dir, "foresight", k) for k in (1, 2)) + (res[2],)
-            methods["foresight"] = (chained(bases, fs, task, net), all_g)
-    else:
-        typer.echo("evaluate: no constant-reward residuals yet (train-residual --phase 1..3); "
-                   "evaluating the bases only")
+    params = lambda reward, k: m.residual_dir(run_dir, reward, k) / "params"  # noqa: E731
+
+    def covering(phases: set[int]) -> list[str]:  # the granularities whose phases all have a policy
+        span = lambda g: set(range(stage.GRANULARITIES[g][0] + 1, stage.GRANULARITIES[g][1] + 2))  # noqa: E731
+        return [g for g in all_g if span(g) <= phases]
+
+    base_in = _base_params(run_dir)
+    # name -> (Method, granularities, the artifacts its results depend on)
+    methods = {"base_e2e": (m.end_to_end(bases, task, net), [g for g in all_g if g == "full"], base_in),
+               "base_chained": (m.chained(bases, None, task, net), all_g, base_in)}
+    const = {k for k in (1, 2, 3) if params("constant", k).exists()}
+    if const:
+        zero = m.zero_residual(task, net)
+        res = tuple(m.load_residual(task, net, run_dir, "constant", k) if k in const else zero
+                    for k in (1, 2, 3))
+        methods["residual"] = (m.chained(bases, res, task, net), covering(const),
+                               base_in + [params("constant", k) for k in sorted(const)])
+        # ROTATE has no next phase: the foresight method's phase 3 is the constant-reward residual.
+        fore = {k for k in (1, 2) if params("foresight", k).exists()}
+        if fore:
+            fs = tuple(m.load_residual(task, net, run_dir, "foresight", k) if k in fore else zero
+                       for k in (1, 2)) + (res[2],)
+            have_f = fore | ({3} & const)
+            methods["foresight"] = (m.chained(bases, fs, task, net), covering(have_f),
+                                    base_in + [params("foresight", k) for k in sorted(fore)]
+                                    + [params("constant", 3)] * (3 in const))
+    if const != {1, 2, 3}:
+        typer.echo(f"evaluate: no constant-reward residual for phase(s) {sorted({1, 2, 3} - const)} "
+                   "yet (train-residual --phase k); the residual methods skip the granularities "
+                   "that need them")
     # Table III: the boundary predictors score each method's terminal states where they exist.
     net_p, scorers = _predictor(cfg), {}
     images = jax.jit(jax.vmap(task.images))
@@ -530,39 +548,48 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
             like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
             pp, f = checkpoints.load(pdir / "params", like), jax.jit(fit_predictor.shaping(net_p))
             scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
-    used = (_base_params(run_dir) + sorted(run_dir.glob("residual/*/phase_*/params"))
-            + sorted(run_dir.glob("predictor/phase_*/params")))
-    # Each (method, granularity) result is kept as soon as it is measured, keyed by everything
-    # it depends on, so a re-run after a pre-emption picks up where the last one stopped.
+    predictors = sorted(run_dir.glob("predictor/phase_*/params"))
+    # Each (method, granularity) result is kept as soon as it is measured, keyed by the config and
+    # the artifacts that method depends on, so a re-run after a pre-emption (or after more
+    # residuals were trained) measures only what is new.
     from tqdm import tqdm
 
     from frx import manifest
 
+    conf = _conf(cfg, ["task", "camera", "eval.episodes", "eval.seeds", "residual.alpha"])
+    prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
+                                                   *(q for _, _, ins in methods.values() for q in ins)}}
     partial = run_dir / "eval" / "partial.json"
-    key = manifest.config_hash({"config": _conf(cfg, ["task", "camera", "eval.episodes", "eval.seeds",
-                                                      "residual.alpha"]),
-                                "inputs": {str(p): manifest.fingerprint(p) for p in used}})
-    kept = json.loads(partial.read_text()) if partial.exists() else {}
-    kept = kept if kept.get("key") == key else {"key": key, "results": {}}
+    try:
+        kept = json.loads(partial.read_text()) if partial.exists() else {}
+    except json.JSONDecodeError:
+        kept = {}
     results, scores = {}, {}
-    bar = tqdm(total=sum(len(g) for _, g in methods.values()), desc="evaluate", unit="granularity")
-    for name, (method, grans) in methods.items():
-        def on_result(g, res, score, name=name):
-            kept["results"].setdefault(name, {})[g] = [res, score]
+    bar = tqdm(total=sum(len(g) for _, g, _ in methods.values()), desc="evaluate", unit="granularity")
+    for name, (method, grans, inputs) in methods.items():
+        scored = name != "base_e2e"
+        key = manifest.config_hash({"config": conf, "inputs": [prints[p] for p in inputs]
+                                    + ([prints[p] for p in predictors] if scored else [])})
+        entry = kept.get(name) if isinstance(kept.get(name), dict) and kept[name].get("key") == key \
+            else {"key": key, "results": {}}
+        kept[name] = entry
+
+        def on_result(g, res, score, name=name, entry=entry):
+            entry["results"][g] = [res, score]
             partial.parent.mkdir(parents=True, exist_ok=True)
             tmp = partial.with_suffix(".tmp")
             tmp.write_text(json.dumps(kept))
             os.replace(tmp, partial)
             bar.set_postfix_str(f"{name}/{g} {100 * res[0]:.1f}%")
             bar.update(1)
-        done = {g: tuple(v) for g, v in kept["results"].get(name, {}).items()}
-        bar.update(len([g for g in grans if g in done]))
+        done = {g: tuple(v) for g, v in entry["results"].items() if g in grans}
+        bar.update(len(done))
         results[name], sc = stage.evaluate(task, rollout, method, banks, grans, episodes, seeds,
-                                           scorers if name != "base_e2e" else None,
-                                           done=done, on_result=on_result)
+                                           scorers if scored else None, done=done, on_result=on_result)
         if sc:
             scores[name] = sc
     bar.close()
+    used = sorted(prints)
     typer.echo(stage.write(results, run_dir / "eval", episodes, seeds, scores))
     _done(cfg, "evaluate", run_dir / "eval", ["task", "camera", "eval", "residual.alpha"], used, {}, t0)
 

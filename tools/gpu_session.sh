@@ -56,12 +56,19 @@ for s in "$@"; do
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;
+    # resw: train the residual of the base's weakest phase (lowest oracle-start success in the
+    # last eval's base_chained row), the phase issue 3's ">= 20 points" target is about.
+    resw) k=$(python3 -c "import json; s=json.load(open('$RUN/eval/metrics.json'))['success']['base_chained']; \
+print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") || break
+          echo "$k" > "$DEV/res/weakest.txt"
+          step resw "${cli[@]}" train-residual --phase "$k" reward=constant scale=$SCALE run_dir="$RUN" ${RES_ARGS:-} ;;
     res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE \
              run_dir="$RUN" ${RES_ARGS:-} ;;
     backward) step backward "${cli[@]}" backward scale=$SCALE run_dir="$RUN" ;;
     # eval: EVAL_ARGS may narrow eval.granularities; eval-all then measures the rest (each
     # (method, granularity) result is kept as it lands, so the two share the finished ones).
     eval) step eval "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ;;
+    eval2) step eval2 "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ;;
     eval-all) step eval-all "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ;;
     coupling) step coupling "${cli[@]}" coupling scale=$SCALE run_dir="$RUN" ;;
     *) echo "unknown step $s"; exit 2 ;;
