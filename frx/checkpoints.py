@@ -1,5 +1,6 @@
 """Parameter checkpoints (orbax). Writes go to a temporary name and are renamed into place,
-so a killed stage never leaves a half-written checkpoint under the real name."""
+so a killed stage never leaves a half-written checkpoint under the real name: at any instant
+either `path` or (between the two renames) `path.old` holds the last complete checkpoint."""
 
 from __future__ import annotations
 
@@ -15,6 +16,21 @@ import orbax.checkpoint as ocp
 SIDECAR = "frx_meta.json"
 
 
+class CorruptCheckpoint(ValueError):
+    """A checkpoint exists but cannot be read back whole (truncated, or of another structure)."""
+
+    def __init__(self, path: Path, why: str):
+        super().__init__(f"checkpoint {path} is corrupt or incomplete ({why}); delete it and re-run "
+                         "the stage that made it")
+        self.path = path
+
+
+def _complete(path: Path) -> Path:
+    """`path`, or its previous version where a save was killed between its two renames."""
+    old = path.with_name(path.name + ".old")
+    return old if not path.exists() and old.exists() else path
+
+
 def save(path: Path, tree: Any, meta: dict | None = None) -> None:
     """Write `tree` (and a JSON `meta` beside it, inside the same directory) atomically."""
     path = Path(path).absolute()
@@ -25,25 +41,36 @@ def save(path: Path, tree: Any, meta: dict | None = None) -> None:
     ckpt.wait_until_finished()
     if meta is not None:
         (tmp / SIDECAR).write_text(json.dumps(meta))
-    shutil.rmtree(path, ignore_errors=True)
+    old = path.with_name(path.name + ".old")
+    if path.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        path.rename(old)
     tmp.rename(path)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def load(path: Path, like: Any) -> Any:
     """Restore onto the structure (and dtypes) of `like`."""
-    path = Path(path).absolute()
+    path = _complete(Path(path).absolute())
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} is missing")
-    tree = ocp.StandardCheckpointer().restore(path, like)
+    try:
+        tree = ocp.StandardCheckpointer().restore(path, like)
+        tree = jax.tree.map(np.asarray, tree)  # reads every byte: a truncated file fails here
+    except Exception as e:  # orbax/tensorstore raise many types for damaged files
+        raise CorruptCheckpoint(path, str(e).splitlines()[0][:160] if str(e) else type(e).__name__) from e
     # Orbax hands back arrays committed to a device; jit outputs are uncommitted, and jit keys
     # its cache on that, so a restored tree would make the first reuse of a program recompile.
-    return jax.tree.map(lambda a: jax.numpy.asarray(np.asarray(a)), tree)
+    return jax.tree.map(jax.numpy.asarray, tree)
 
 
 def load_meta(path: Path) -> dict | None:
     """The JSON saved with a checkpoint, or None where there is none."""
-    f = Path(path) / SIDECAR
-    return json.loads(f.read_text()) if f.exists() else None
+    f = _complete(Path(path)) / SIDECAR
+    try:
+        return json.loads(f.read_text()) if f.exists() else None
+    except json.JSONDecodeError:
+        return None  # a damaged sidecar: the checkpoint is not trusted for resuming
 
 
 def save_state(path: Path, tree: Any, meta: dict | None = None) -> None:

@@ -49,6 +49,10 @@ def _setup(config: str, overrides: list[str], debug: bool):
     from frx import config as frx_config
 
     try:
+        flags = [o for o in overrides if o.startswith("-")]
+        if flags:
+            raise frx_config.ConfigError(f"unknown option {flags[0]} (see `frx COMMAND --help`); "
+                                         "config overrides are written key=value")
         cfg = frx_config.load(config, overrides)
     except frx_config.ConfigError as e:
         if debug:
@@ -169,10 +173,31 @@ def _flow(cfg):
                       steps=int(b.flow_steps))
 
 
+def _fail(msg: str) -> None:
+    typer.echo(f"frx: error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
 def _need(path: Path, stage: str, run_dir) -> None:
+    """Refuse, before any work, an upstream artifact that is absent, unfinished or damaged."""
+    from frx import manifest
+    from frx.stages import status
+
+    path, run_dir = Path(path), Path(run_dir)
+    if not run_dir.is_dir():
+        _fail(f"run directory {run_dir} does not exist; run `frx collect-demos run_dir={run_dir}` "
+              "first, or point run_dir= at an existing run")
     if not path.exists():
-        typer.echo(f"frx: error: {path} is missing; run `frx {stage} run_dir={run_dir}` first", err=True)
-        raise typer.Exit(2)
+        _fail(f"{path} is missing; run `frx {stage} run_dir={run_dir}` first")
+    rel = status.owner(path, run_dir)
+    if rel is None:
+        return
+    d, cmd = run_dir / rel, status.command_for(rel)
+    if not (d / manifest.NAME).exists():
+        _fail(f"{d} is incomplete (`frx {cmd}` did not finish); re-run `frx {cmd} run_dir={run_dir}`")
+    if manifest.read(d) is None:
+        _fail(f"{d / manifest.NAME} is corrupt; re-run `frx {cmd} --force run_dir={run_dir}` to "
+              "re-make that artifact")
 
 
 @app.command("train-base", context_settings=_EXTRA)
@@ -436,16 +461,31 @@ def backward_plan(n_phases: int = 3) -> list[list[str]]:
     return plan
 
 
-def _run_in_process(args: list[str]) -> int:
-    """One stage command inside this process (its compiled programs stay in memory for the next
-    stage); the exit code a subprocess would have given."""
+def run_cli(args: list[str]) -> int:
+    """Run one `frx` command in this process and return its exit code. Known failures (a missing
+    or damaged artifact, a NaN stop) print one line and give exit code 2; `--debug` re-raises."""
+    from frx import checkpoints
+    from frx.stages import status
+
     try:
         r = app(args, standalone_mode=False)
-    except FileNotFoundError as e:  # a missing upstream artifact, as main() reports it
+    except typer.Abort:
+        return 130
+    except (FileNotFoundError, checkpoints.CorruptCheckpoint) as e:
         if "--debug" in args:
             raise
-        typer.echo(f"frx: error: {e}", err=True)
+        msg = str(e)
+        run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("run_dir=")), None)
+        rel = status.owner(e.path, Path(run_dir)) if run_dir and getattr(e, "path", None) else None
+        if isinstance(e, checkpoints.CorruptCheckpoint) and rel:
+            msg = msg.replace("the stage that made it", f"`frx {status.command_for(rel)} --force`")
+        typer.echo(f"frx: error: {msg}", err=True)
         return 2
+    except Exception as e:
+        if hasattr(e, "show") and hasattr(e, "exit_code"):  # click's usage errors (typer vendors click)
+            e.show()
+            return e.exit_code
+        raise
     return r if isinstance(r, int) else 0
 
 
@@ -469,7 +509,7 @@ def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         if plan_only:
             continue
         rc = (subprocess.run([sys.executable, "-m", "frx.cli", *cmd]).returncode if isolate
-              else _run_in_process(cmd))
+              else run_cli(cmd))
         if rc != 0:
             typer.echo(f"frx: error: backward stopped at stage {i} (`frx {' '.join(stage_args)}`, exit "
                        f"{rc}); fix it and re-run backward: finished stages are skipped", err=True)
@@ -633,14 +673,10 @@ def main() -> None:
         "JAX_COMPILATION_CACHE_DIR", os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     try:
-        app()
+        code = run_cli(sys.argv[1:])
     except KeyboardInterrupt:
-        sys.exit(130)
-    except FileNotFoundError as e:  # a missing upstream artifact (stages.methods.MissingArtifact)
-        if "--debug" in sys.argv:
-            raise
-        typer.echo(f"frx: error: {e}", err=True)
-        sys.exit(2)
+        code = 130
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,27 @@ for _k in (2, 1):
 GRAPH += [(None, "evaluate", "eval")]
 
 
+def command_for(rel: str) -> str:
+    """The `frx` command that makes the artifact directory `rel` (a GRAPH path)."""
+    stage = next(st for _, st, r in GRAPH if r == rel)
+    parts = rel.split("/")
+    if stage.startswith("train-residual"):
+        return f"train-residual --phase {parts[-1][-1]} reward={parts[1]}"
+    if parts[-1].startswith("phase_"):
+        return f"{stage} --phase {parts[-1][-1]}"
+    return stage
+
+
+def owner(path: Path, run_dir: Path) -> str | None:
+    """The GRAPH directory (relative to run_dir) that `path` lies in, or None."""
+    try:
+        rel = Path(path).resolve().relative_to(Path(run_dir).resolve()).as_posix()
+    except ValueError:
+        return None
+    hits = [r for _, _, r in GRAPH if rel == r or rel.startswith(r + "/")]
+    return max(hits, key=len) if hits else None
+
+
 def _metric(m: dict) -> str:
     metrics = m.get("metrics") or {}
     for key in ("full", "final_success", "accuracy", "mean_label", "base_success_rate"):
@@ -48,7 +69,7 @@ def rows(run_dir: Path) -> list[dict]:
                        changed_inputs=stale)
         elif d.exists() and any(d.iterdir()):
             row["state"] = "partial"
-            meta = checkpoints.load_meta(d / "ckpt") if (d / "ckpt").exists() else None
+            meta = checkpoints.load_meta(d / "ckpt")
             if meta:
                 row["metric"] = f"{len(meta['rows'])} iterations checkpointed"
         out.append(row)

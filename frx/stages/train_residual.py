@@ -96,7 +96,7 @@ _CSV_HEADER = "iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s\n"
 
 def _resume(ckpt: Path, fingerprint: str, like) -> tuple[list, int, float]:
     """(rows so far, iterations done, wall seconds spent) from a checkpoint of the same run."""
-    meta = checkpoints.load_meta(ckpt) if ckpt.exists() else None
+    meta = checkpoints.load_meta(ckpt)
     if meta is None:
         return [], 0, 0.0
     if meta["fingerprint"] != fingerprint:
