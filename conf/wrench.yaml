@@ -5,6 +5,7 @@ defaults:
   - _self_
   - scale: paper
 
+task_name: wrench_nut   # a run directory holds one task's artifacts (checked by every stage)
 run_dir: runs/wrench
 phase: 1          # 1..3: GRASP, INSERT, ROTATE
 seed: 0

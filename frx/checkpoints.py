@@ -13,16 +13,9 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from frx.errors import CorruptCheckpoint
+
 SIDECAR = "frx_meta.json"
-
-
-class CorruptCheckpoint(ValueError):
-    """A checkpoint exists but cannot be read back whole (truncated, or of another structure)."""
-
-    def __init__(self, path: Path, why: str):
-        super().__init__(f"checkpoint {path} is corrupt or incomplete ({why}); delete it and re-run "
-                         "the stage that made it")
-        self.path = path
 
 
 def _complete(path: Path) -> Path:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -18,13 +19,9 @@ FORCE = typer.Option(False, "--force", help="redo the stage even if its outputs 
 
 
 def _conf(cfg, keys: list[str]) -> dict:
-    from omegaconf import OmegaConf
+    from frx.config import select
 
-    out = {}
-    for k in keys:
-        v = OmegaConf.select(cfg, k)
-        out[k] = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
-    return out
+    return select(cfg, keys)
 
 
 def _fresh(cfg, stage: str, out: Path, keys: list[str], inputs: list[Path], force: bool) -> bool:
@@ -43,6 +40,7 @@ def _done(cfg, stage: str, out: Path, keys: list[str], inputs: list[Path], metri
     from frx import manifest
 
     manifest.write(out, stage, _conf(cfg, keys), inputs, metrics, time.time() - t0)
+    manifest.mark_run(Path(cfg.run_dir), str(cfg.task_name), str(cfg.scale_name))
 
 
 def _setup(config: str, overrides: list[str], debug: bool):
@@ -54,6 +52,13 @@ def _setup(config: str, overrides: list[str], debug: bool):
             raise frx_config.ConfigError(f"unknown option {flags[0]} (see `frx COMMAND --help`); "
                                          "config overrides are written key=value")
         cfg = frx_config.load(config, overrides)
+        from frx import manifest
+
+        made = manifest.run_task(Path(cfg.run_dir))
+        if made is not None and made != cfg.task_name:
+            raise frx_config.ConfigError(
+                f"run directory {cfg.run_dir} holds artifacts of task '{made}', not '{cfg.task_name}'"
+                f" (--config {config}); use another run_dir=")
     except frx_config.ConfigError as e:
         if debug:
             raise
@@ -63,15 +68,24 @@ def _setup(config: str, overrides: list[str], debug: bool):
 
 
 def make_task(cfg):
+    """The task of a config; one object per distinct config in a process, so that stages run
+    in one process (`backward`) share its traced and compiled programs."""
     from frx.sim.render import CameraConfig
-    from frx.sim.wrench_task import TaskConfig, WrenchTask
+    from frx.sim.wrench_task import TaskConfig
 
     t = cfg.task
-    return WrenchTask(
-        TaskConfig(substeps=int(t.substeps), horizons=tuple(int(h) for h in t.horizons),
-                   across_flats=tuple(float(a) for a in t.across_flats), clearance=float(t.clearance)),
-        CameraConfig(height=int(cfg.camera.height), width=int(cfg.camera.width),
-                     cast=str(cfg.camera.get("cast", "auto"))))
+    return _task(TaskConfig(substeps=int(t.substeps), horizons=tuple(int(h) for h in t.horizons),
+                            across_flats=tuple(float(a) for a in t.across_flats),
+                            clearance=float(t.clearance)),
+                 CameraConfig(height=int(cfg.camera.height), width=int(cfg.camera.width),
+                              cast=str(cfg.camera.get("cast", "auto"))))
+
+
+@functools.cache
+def _task(task_config, camera_config):
+    from frx.sim.wrench_task import WrenchTask
+
+    return WrenchTask(task_config, camera_config)
 
 
 @app.command("collect-demos", context_settings=_EXTRA)
@@ -288,7 +302,8 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
                   checkpoint_every=int(r.checkpoint_every), shaping=shaping, shaping_params=shaping_params)
     typer.echo(f"train-residual phase {k + 1} -> {out}: {m['samples']} samples, "
                f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
-    _done(cfg, "train-residual", out, keys, inputs, {"final_success": m["final_success"]}, t0)
+    _done(cfg, "train-residual", out, keys, inputs, {"final_success": m["final_success"],
+                                                      "nan_resets": m["nan_resets"]}, t0)
 
 
 def _predictor(cfg):
@@ -464,20 +479,25 @@ def backward_plan(n_phases: int = 3) -> list[list[str]]:
 def run_cli(args: list[str]) -> int:
     """Run one `frx` command in this process and return its exit code. Known failures (a missing
     or damaged artifact, a NaN stop) print one line and give exit code 2; `--debug` re-raises."""
-    from frx import checkpoints
+    from frx import errors
     from frx.stages import status
 
     try:
         r = app(args, standalone_mode=False)
     except typer.Abort:
         return 130
-    except (FileNotFoundError, checkpoints.CorruptCheckpoint) as e:
+    except errors.TrainingDiverged as e:
+        if "--debug" in args:
+            raise
+        typer.echo(f"frx: error: {e}", err=True)
+        return 3
+    except (FileNotFoundError, errors.CorruptCheckpoint) as e:
         if "--debug" in args:
             raise
         msg = str(e)
         run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("run_dir=")), None)
         rel = status.owner(e.path, Path(run_dir)) if run_dir and getattr(e, "path", None) else None
-        if isinstance(e, checkpoints.CorruptCheckpoint) and rel:
+        if isinstance(e, errors.CorruptCheckpoint) and rel:
             msg = msg.replace("the stage that made it", f"`frx {status.command_for(rel)} --force`")
         typer.echo(f"frx: error: {msg}", err=True)
         return 2
@@ -581,7 +601,7 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
                    "that need them")
     # Table III: the boundary predictors score each method's terminal states where they exist.
     net_p, scorers = _predictor(cfg), {}
-    images = jax.jit(jax.vmap(task.images))
+    images = stage.renderer(task)
     for k, gran in ((1, "grasp"), (2, "insert")):
         pdir = _predictor_dir(run_dir, k)
         if (pdir / "params").exists():
@@ -650,16 +670,26 @@ def report(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
                f"on {s['device']}")
 
 
-@app.command("status")
-def status(run_dir: Path = typer.Argument(..., help="a run directory"),
+@app.command("status", context_settings=_EXTRA)
+def status(ctx: typer.Context, run_dir: Path = typer.Argument(..., help="a run directory"),
+           config: str = CONFIG, debug: bool = DEBUG,
            as_json: bool = typer.Option(False, "--json", help="machine-readable rows")) -> None:
-    """The stage graph of a run: one line per artifact (done / stale / partial / missing)."""
+    """The stage graph of a run: one line per artifact (done / stale / partial / missing).
+
+    Give the same overrides as for `frx backward` (the run's scale is the default): an artifact
+    is stale when its inputs changed, when the config it was made with differs, or when
+    something it was made from is stale itself; exactly what `backward` would redo."""
+    from frx import manifest
     from frx.stages import status as stage
 
     if not run_dir.is_dir():
         typer.echo(f"frx: error: run directory {run_dir} does not exist", err=True)
         raise typer.Exit(2)
-    rs = stage.rows(run_dir)
+    scale = manifest.run_scale(run_dir)
+    overrides = ([f"scale={scale}"] if scale and not any(a.startswith("scale=") for a in ctx.args)
+                 else []) + list(ctx.args) + [f"run_dir={run_dir}"]
+    cfg = _setup(config, overrides, debug) if scale or ctx.args else None
+    rs = stage.rows(run_dir, (lambda keys: _conf(cfg, keys)) if cfg is not None else None)
     typer.echo(json.dumps(rs, indent=2) if as_json else stage.table(rs))
 
 

@@ -65,5 +65,14 @@ def validate(cfg: DictConfig) -> None:
            f"{cfg.base.steps}/{cfg.base.batch}")
 
 
+def select(cfg: DictConfig, keys: list[str]) -> dict:
+    """{key: resolved value} for dotted keys (what a stage's manifest records it was made with)."""
+    out = {}
+    for k in keys:
+        v = OmegaConf.select(cfg, k)
+        out[k] = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+    return out
+
+
 def to_yaml(cfg: DictConfig) -> str:
     return OmegaConf.to_yaml(cfg, resolve=True)

@@ -81,3 +81,30 @@ def write(out_dir: Path, stage: str, config: dict, inputs: list[Path], metrics: 
     tmp = out_dir / (NAME + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2, default=str))
     os.replace(tmp, out_dir / NAME)
+
+
+RUN_MARKER = "frx_run.json"
+
+
+def mark_run(run_dir: Path, task: str, scale: str) -> None:
+    """Record which task (and scale) a run directory's artifacts belong to, once."""
+    f = Path(run_dir) / RUN_MARKER
+    if not f.exists():
+        tmp = f.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"task": task, "scale": scale}))
+        os.replace(tmp, f)
+
+
+def _marker(run_dir: Path) -> dict:
+    try:
+        return json.loads((Path(run_dir) / RUN_MARKER).read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def run_task(run_dir: Path) -> str | None:
+    return _marker(run_dir).get("task")
+
+
+def run_scale(run_dir: Path) -> str | None:
+    return _marker(run_dir).get("scale")

@@ -2,19 +2,30 @@
 paths, tiny counts): collect-demos -> train-base -> train-residual (phases 1..3, reward=constant)
 -> backward (Algorithm 1 with foresight) -> evaluate (all four methods) -> report."""
 
+import contextlib
+import io
 import json
-import subprocess
-import sys
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 
+from frx.cli import run_cli
+
+
+class _Result(NamedTuple):
+    stdout: str
+    stderr: str
+
 
 def _frx(*args):
-    r = subprocess.run([sys.executable, "-m", "frx.cli", *args, "scale=smoke"], capture_output=True,
-                       text=True)
-    assert r.returncode == 0, f"frx {' '.join(args)} failed:\n{r.stderr[-3000:]}"
-    return r
+    """One `frx` command in this process (as `frx backward` runs its stages): programs traced by
+    one stage are reused by the next, which keeps the suite inside its time budget."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = run_cli([*args, "scale=smoke"])
+    assert rc == 0, f"frx {' '.join(args)} failed ({rc}):\n{err.getvalue()[-3000:]}"
+    return _Result(out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="module")
@@ -87,10 +98,10 @@ def test_evaluate(run_dir):
     assert set(m["terminal_score"]) == {"base_chained", "residual", "foresight"}
     assert "| foresight |" in r.stdout and "Table III" in r.stdout
     # Each (method, granularity) result was kept as it landed; a re-run measures nothing again.
-    kept = json.loads((run_dir / "eval" / "partial.json").read_text())["results"]
-    assert sum(len(v) for v in kept.values()) == 1 + 3 * 6
-    again = json.loads(_frx("evaluate", f"run_dir={run_dir}") and (run_dir / "eval" / "metrics.json").read_text())
-    assert again["success"] == m["success"]
+    kept = json.loads((run_dir / "eval" / "partial.json").read_text())
+    assert sum(len(v["results"]) for v in kept.values()) == 1 + 3 * 6
+    _frx("evaluate", f"run_dir={run_dir}")
+    assert json.loads((run_dir / "eval" / "metrics.json").read_text())["success"] == m["success"]
 
 
 def test_report(run_dir):

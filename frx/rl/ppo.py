@@ -2,14 +2,17 @@
 
 The environment is any pair of pure batched functions
     reset(key, ctx) -> (env_state, obs)      # ctx: env data passed as an argument (may be None)
-    step(env_state, action, key) -> (env_state, obs, reward, done)   # resets finished envs itself
-so PPO knows nothing of MuJoCo, base policies or files. The residual env (frx.rl.residual_env)
+    step(env_state, action, key) -> (env_state, obs, reward, done[, counts])  # resets finished envs
+where the optional `counts` is a dict of [B] numbers PPO sums over the rollout into its metrics
+(e.g. how many envs the simulator had to reset after a NaN), so PPO knows nothing of MuJoCo,
+base policies or files. The residual env (frx.rl.residual_env)
 folds the frozen base policy into `step`; PPO only ever sees the residual action.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -100,9 +103,14 @@ def _strong(tree):
     return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jp.asarray(x).dtype), tree)
 
 
+@functools.cache
+def _jit_reset(env: Env):
+    return jax.jit(env.reset)
+
+
 def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = None) -> TrainState:
     k_env, k_net, k_next = jax.random.split(key, 3)
-    env_state, obs = jax.jit(env.reset)(k_env, ctx)
+    env_state, obs = _jit_reset(env)(k_env, ctx)
     carry = net.initial_carry(cfg.num_envs)
     start = jp.ones((cfg.num_envs,), bool)
     params = net.init(k_net, carry, jax.tree.map(lambda x: x[None], obs), start[None])
@@ -126,10 +134,10 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig):
         action = mean + jp.exp(log_std) * jax.random.normal(k_act, mean.shape)
         action = jp.where(critic_only, jp.zeros_like(action), action)
         logp = gaussian_logp(action, mean, log_std)
-        env_state, obs, reward, done = env.step(ts.env_state, action, k_env)
+        env_state, obs, reward, done, *counts = env.step(ts.env_state, action, k_env)
         ep_ret = ts.ep_return + reward
         tr = Transition(ts.obs, ts.start, action, logp, value, reward, done)
-        stats = (done, jp.where(done, ep_ret, 0.0))
+        stats = (done, jp.where(done, ep_ret, 0.0), {k: jp.sum(v) for k, v in (counts or [{}])[0].items()})
         ts = ts._replace(env_state=env_state, obs=obs, carry=carry, start=done, key=key,
                          ep_return=jp.where(done, 0.0, ep_ret))
         return ts, (tr, stats)
@@ -137,7 +145,7 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig):
     def update(ts: TrainState, opt_state, critic_only) -> tuple[TrainState, Any, dict]:
         critic_only = jp.asarray(critic_only)
         ts_in, carry0 = ts, ts.carry
-        ts, (traj, (dones, returns)) = jax.lax.scan(
+        ts, (traj, (dones, returns, counts)) = jax.lax.scan(
             lambda t, x: policy_step(critic_only, t, x), ts, None, length=cfg.rollout_len)
         _, _, last_value, _ = net.apply(ts.params, ts.carry, jax.tree.map(lambda x: x[None], ts.obs),
                                         ts.start[None])
@@ -166,7 +174,11 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig):
         n_done = jp.sum(dones)
         metrics = {k: jp.mean(v) for k, v in info.items()}
         metrics.update(episodes=n_done, mean_return=jp.sum(returns) / jp.maximum(n_done, 1),
-                       mean_reward=jp.mean(traj.reward))
+                       mean_reward=jp.mean(traj.reward), **{k: jp.sum(v) for k, v in counts.items()})
+        # A non-finite loss or parameter ends training at the stage level (the caller keeps its
+        # last good checkpoint); the flag costs one reduction per iteration.
+        metrics["finite"] = jp.all(jp.stack([jp.all(jp.isfinite(x)) for x in jax.tree.leaves(params)]
+                                            + [jp.all(jp.isfinite(v)) for v in info.values()]))
         out = ts._replace(params=params, key=key)
         out = jax.tree.map(lambda new, old: jax.lax.convert_element_type(new, old.dtype), out, ts_in)
         return out, opt_state, metrics

@@ -121,6 +121,9 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         # A restarted env gets a fresh chunk (the phase check alone would miss GRASP -> GRASP).
         chunk = s.chunk._replace(index=jp.where(done, policy.horizon, s.chunk.index))
         obs, base_action, chunk = observe(s.ctx, es, chunk, k_b)
-        return ResidualEnvState(es, chunk, base_action, s.ctx), obs, beta, done
+        # Envs the simulator reset after a NaN or a runaway this step (counted, never trained on
+        # as successes: a recovered env is done with beta = 0).
+        counts = {"nan_resets": (nxt.nan_resets - s.task.nan_resets).astype(jp.float32)}
+        return ResidualEnvState(es, chunk, base_action, s.ctx), obs, beta, done, counts
 
     return Env(reset, step)

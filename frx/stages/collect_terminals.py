@@ -16,9 +16,9 @@ import jax.numpy as jp
 import numpy as np
 from tqdm import tqdm
 
-from frx.rl.residual_env import sample_starts
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
+from frx.stages.evaluate import renderer, sampler
 
 SEED_OFFSET = 2_000_029  # start/rollout keys of this stage, apart from training and evaluation
 
@@ -30,8 +30,8 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     `top_up` (smoke scale only, where the bases are barely trained): fill a shortfall with the
     expert's states at the same boundary, counted apart in the metrics."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    sample = jax.jit(lambda b, k: sample_starts(task, b, jp.asarray(phase), k, batch))
-    images = jax.jit(jax.vmap(task.images))
+    sample = lambda b, k: sampler(task, batch)(b, jp.asarray(phase), k)  # noqa: E731
+    images = renderer(task)
     bank = {k: jp.asarray(v) for k, v in bank.items()}
     states, third, wrist = [], [], []
     attempts = successes = nan_resets = 0
@@ -57,8 +57,8 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     if top_up is not None and successes < keep:
         from_expert = keep - successes
         rows = {k: jp.asarray(v) for k, v in top_up.items()}
-        st = jax.jit(lambda b, k: sample_starts(task, b, jp.asarray(phase + 1), k, from_expert))(
-            rows, jax.random.PRNGKey(SEED_OFFSET + seed))
+        st = sampler(task, from_expert)(rows, jp.asarray(phase + 1),
+                                        jax.random.PRNGKey(SEED_OFFSET + seed))
         imgs = images(st)
         states.append(state_io.to_arrays(st))
         third.append(np.asarray(imgs["third"]))

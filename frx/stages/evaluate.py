@@ -51,6 +51,7 @@ class _Switched:
         return jp.take_along_axis(chunks, obs["phase"][None, :, None, None], 0)[0]
 
 
+@functools.cache  # one traced program per (task, policy, net, alpha, n) in a process: stages share it
 def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: int):
     switched = _Switched(policy)
     images = jax.vmap(task.images)
@@ -95,8 +96,15 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
 
 
 @functools.cache
-def _sample(task: WrenchTask, n: int):
+def sampler(task: WrenchTask, n: int):
+    """jit(bank, phase, key) -> n fresh episodes of `phase` drawn from `bank` (phase is traced)."""
     return jax.jit(lambda bank, phase, key: sample_starts(task, bank, phase, key, n))
+
+
+@functools.cache
+def renderer(task: WrenchTask):
+    """jit(states) -> {view: [B, H, W, 3]} for a batch of env states."""
+    return jax.jit(jax.vmap(task.images))
 
 
 def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int, seeds: int):
@@ -108,7 +116,7 @@ def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int,
             parts.append(task.batched.reset(jax.random.split(k_start, episodes)))
         else:  # oracle init: the expert's own states at the boundary
             bank = {k: jp.asarray(v) for k, v in banks[first].items()}
-            parts.append(_sample(task, episodes)(bank, jp.asarray(first), k_start))
+            parts.append(sampler(task, episodes)(bank, jp.asarray(first), k_start))
     st = jax.tree.map(lambda *x: jp.concatenate(x), *parts)
     return st.replace(final_phase=jp.full((episodes * seeds,), last, jp.int32))
 

@@ -4,6 +4,7 @@ accuracy vs the majority class, Brier, ECE and a reliability diagram."""
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -56,6 +57,7 @@ def params_like(net: ForesightPredictor, height: int, width: int):
     return jax.eval_shape(net.init, jax.random.PRNGKey(0), {v: img for v in VIEWS})
 
 
+@functools.cache  # the same function object for the same net: programs using it are shared
 def shaping(net: ForesightPredictor):
     """The residual env's foresight hook: (params, images) -> p_phi(o') (paper Eq. 8)."""
     return lambda params, imgs: jax.nn.sigmoid(net.apply(params, {v: imgs[v] for v in VIEWS}))

@@ -3,6 +3,7 @@ of phase k, all batched on the device; kappa_i = number of successes (Algorithm 
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -18,6 +19,20 @@ from frx.sim.wrench_task import WrenchTask
 SEED_OFFSET = 3_000_017
 
 
+@functools.cache
+def _starts(task: WrenchTask):
+    """jit(rows, phase, key): terminal states continued as fresh episodes of `phase`."""
+
+    @jax.jit
+    def starts(rows, phase, key):
+        keys = jax.random.split(key, rows["variant"].shape[0])
+        s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, jax.vmap(task.reset)(keys))
+        # Independent futures: each copy gets its own RNG key (policy sampling, resets).
+        return jax.vmap(lambda st: task.begin_phase(st, phase))(s.replace(key=keys))
+
+    return starts
+
+
 def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int, k_rep: int,
         batch: int, seed: int, out_dir: Path) -> dict:
     """next_phase: 0-based phase k+1. `make_rollout(n)` gives the rollout for n envs."""
@@ -25,14 +40,7 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
     n = terminals["variant"].shape[0]
     per_batch = max(1, batch // k_rep)  # terminal states per device batch (x k_rep envs)
     rollout = make_rollout(per_batch * k_rep)
-    template = jax.jit(jax.vmap(task.reset))
-
-    @jax.jit
-    def starts(rows, key):
-        keys = jax.random.split(key, rows["variant"].shape[0])
-        s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, template(keys))
-        # Independent futures: each copy gets its own RNG key (policy sampling, resets).
-        return jax.vmap(lambda st: task.begin_phase(st, jp.asarray(next_phase)))(s.replace(key=keys))
+    starts = lambda rows, key: _starts(task)(rows, jp.asarray(next_phase), key)  # noqa: E731
 
     kappa = np.zeros(n, np.int32)
     nan_resets = 0

@@ -1,7 +1,8 @@
 """status: the stage graph of a run directory, one row per artifact.
 
-done: its manifest exists and every input still has the fingerprint it was made from;
-stale: made, but an input changed since (re-run that stage; `backward` does it);
+done: its manifest exists, every input still has the fingerprint it was made from, it was made
+  with the config given (when one is) and nothing it was made from is stale;
+stale: made, but one of those no longer holds (re-run that stage; `backward` does it);
 partial: started, not finished (no manifest yet; train-residual shows its checkpointed progress);
 missing: not started.
 """
@@ -51,22 +52,40 @@ def _metric(m: dict) -> str:
     return ""
 
 
-def rows(run_dir: Path) -> list[dict]:
-    out = []
-    for phase, stage, rel in GRAPH:
+def rows(run_dir: Path, conf=None) -> list[dict]:
+    """One row per GRAPH artifact. `conf(keys) -> {key: value}` gives the current config; with
+    it, an artifact made with other values for its keys is stale too."""
+    out, stale_dirs = [], set()
+    for phase, stage, rel in GRAPH:  # upstream before downstream, so staleness flows down
         d = run_dir / rel
         m = manifest.read(d)
         row = {"phase": phase, "stage": stage, "path": rel, "state": "missing", "metric": "", "wall_s": None}
         if m is not None:
-            stale = []
+            why = []
             for p, fp in m.get("inputs", {}).items():
+                up = owner(Path(p), run_dir)
                 try:
                     if manifest.fingerprint(Path(p)) != fp:
-                        stale.append(p)
+                        why.append(f"input {up or p} changed")
+                        continue
                 except FileNotFoundError:
-                    stale.append(p)
-            row.update(state="stale" if stale else "done", metric=_metric(m), wall_s=m.get("wall_time_s"),
-                       changed_inputs=stale)
+                    why.append(f"input {p} missing")
+                    continue
+                if up in stale_dirs:
+                    why.append(f"input {up} is stale")
+            if conf is not None:
+                now = conf(list(m.get("config", {})))
+                # A stage's phase and reward come from its command, not from the shared config.
+                if "phase" in now and phase is not None:
+                    now["phase"] = phase
+                if "reward" in now and rel.startswith("residual/"):
+                    now["reward"] = rel.split("/")[1]
+                why += [f"config {k}: {m['config'][k]} -> {now[k]}" for k in m.get("config", {})
+                        if manifest.config_hash({"v": m["config"][k]}) != manifest.config_hash({"v": now[k]})]
+            if why:
+                stale_dirs.add(rel)
+            row.update(state="stale" if why else "done", metric=_metric(m), wall_s=m.get("wall_time_s"),
+                       why=sorted(set(why)))
         elif d.exists() and any(d.iterdir()):
             row["state"] = "partial"
             meta = checkpoints.load_meta(d / "ckpt")
@@ -77,8 +96,10 @@ def rows(run_dir: Path) -> list[dict]:
 
 
 def table(rs: list[dict]) -> str:
-    lines = [f"{'phase':>5}  {'stage':<26} {'state':<8} {'key metric':<28} {'wall':>8}"]
+    lines = [f"{'phase':>5}  {'stage':<26} {'state':<8} {'key metric':<28} {'wall':>8}  why"]
     for r in rs:
         wall = f"{r['wall_s']:.0f}s" if r["wall_s"] else ""
-        lines.append(f"{r['phase'] or '-':>5}  {r['stage']:<26} {r['state']:<8} {r['metric']:<28} {wall:>8}")
+        why = "; ".join(r.get("why", []))
+        lines.append(f"{r['phase'] or '-':>5}  {r['stage']:<26} {r['state']:<8} {r['metric']:<28} {wall:>8}  "
+                     f"{why}".rstrip())
     return "\n".join(lines)

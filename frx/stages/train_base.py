@@ -7,6 +7,7 @@ pixels; each training batch is rendered on the device from the stored states.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ from frx.sim.wrench_task import EnvState, WrenchTask, full_precision
 E2E = "e2e"
 
 
+@functools.cache  # one policy object per config: programs built on it are shared across stages
 def make_policy(flow: FlowConfig) -> FlowPolicy:
     return FlowPolicy(BaseEncoder, flow)
 

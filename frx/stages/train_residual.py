@@ -10,6 +10,7 @@ LSTM carries, RNG) is written atomically to `ckpt/`; re-running the same command
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import time
@@ -22,6 +23,7 @@ from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from frx import checkpoints
+from frx.errors import TrainingDiverged
 from frx.policies.encoder import wrist_trunk_params
 from frx.rl import ppo
 from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env
@@ -40,10 +42,9 @@ def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path,
     bank = {k: jp.asarray(v) for k, v in fixed_size_bank(bank, bank_size, seed).items()}
     ctx = ResidualContext(base_params, wrist_trunk_params(base_params), bank, jp.asarray(phase, jp.int32),
                           shaping_params)
-    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping)
     net = residual_net(**net_sizes)
+    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping)
     ts = ppo.init(jax.random.PRNGKey(seed), env, net, ppo_cfg, ctx)
-    update, tx = ppo.make_update(env, net, ppo_cfg)
     opt = tx.init(ts.params)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
     # Everything that shapes the trajectory except the iteration count (extending a run resumes it).
@@ -58,24 +59,36 @@ def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path,
     csv = out_dir / "curve.csv"
     csv.write_text(_CSV_HEADER + "".join(",".join(map(str, r)) + "\n" for r in rows))
     tb = SummaryWriter(str(out_dir / "tb"), purge_step=done or None)
+    nan_total = float(sum(r[7] for r in rows if len(r) > 7))
     bar = tqdm(range(done, len(schedule)), desc=f"train-residual phase {phase + 1}", unit="it",
                initial=done, total=len(schedule))
     for k in bar:
         stage, critic_only = schedule[k]
         if k == warmup_iters:
             opt = tx.init(ts.params)  # joint training starts with fresh Adam moments
-        ts, opt, m = update(ts, opt, critic_only)
+        new_ts, new_opt, m = update(ts, opt, critic_only)
         m = jax.tree.map(float, m)
+        if not m.pop("finite"):
+            last = checkpoints.load_meta(out_dir / "ckpt")
+            kept = (f"the last good checkpoint (iteration {len(last['rows'])}) is intact in "
+                    f"{out_dir / 'ckpt'}" if last else "no checkpoint had been written yet")
+            tb.close()
+            raise TrainingDiverged(
+                f"train-residual phase {phase + 1}: iteration {k} gave a non-finite loss or parameters; "
+                f"stopped before saving anything from it; {kept}. Lower ppo.lr or residual.alpha and re-run")
+        ts, opt = new_ts, new_opt
+        nan_total += m.get("nan_resets", 0.0)
         # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
         row = [k, stage, m["mean_return"], m["episodes"], m["v_loss"], m.get("approx_kl", 0.0),
-               round(time.time() - t0, 3)]
+               round(time.time() - t0, 3), int(m.get("nan_resets", 0))]
         rows.append(row)
         with csv.open("a") as f:
             f.write(",".join(map(str, row)) + "\n")
-        for name in ("mean_return", "episodes", "v_loss", "approx_kl"):
+        for name in ("mean_return", "episodes", "v_loss", "approx_kl", "nan_resets"):
             if name in m:
                 tb.add_scalar(f"{stage}/{name}", m[name], k)
-        bar.set_postfix(stage=stage, success=f"{m['mean_return']:.3f}", eps=int(m["episodes"]))
+        bar.set_postfix(stage=stage, success=f"{m['mean_return']:.3f}", eps=int(m["episodes"]),
+                        nan=int(nan_total))
         if (k + 1) % checkpoint_every == 0 or k + 1 == len(schedule):
             checkpoints.save_state(out_dir / "ckpt", (ts, opt), meta={
                 "fingerprint": fingerprint, "rows": rows, "wall_s": time.time() - t0})
@@ -86,13 +99,20 @@ def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path,
                "ppo": dataclasses.asdict(ppo_cfg), "alpha": alpha,
                "samples": (warmup_iters + iters) * ppo_cfg.num_envs * ppo_cfg.rollout_len,
                "final_success": float(np.mean([r[2] for r in joint[-5:]])) if joint else None,
-               "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None}
+               "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None,
+               "nan_resets": int(nan_total)}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
 
-_CSV_HEADER = "iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s\n"
+@functools.cache  # phases (and reward kinds) with the same shapes share one traced program
+def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: float, shaping):
+    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping)
+    update, tx = ppo.make_update(env, net, ppo_cfg)
+    return env, update, tx
 
+
+_CSV_HEADER = "iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s,nan_resets\n"
 
 def _resume(ckpt: Path, fingerprint: str, like) -> tuple[list, int, float]:
     """(rows so far, iterations done, wall seconds spent) from a checkpoint of the same run."""

@@ -1,0 +1,19 @@
+"""Failures a user can act on. The CLI prints each as one line (`frx: error: ...`), no traceback
+unless --debug; this module imports nothing heavy so that the CLI can catch them cheaply."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class CorruptCheckpoint(ValueError):
+    """A checkpoint exists but cannot be read back whole (truncated, or of another structure)."""
+
+    def __init__(self, path: Path, why: str):
+        super().__init__(f"checkpoint {path} is corrupt or incomplete ({why}); delete it and re-run "
+                         "the stage that made it")
+        self.path = path
+
+
+class TrainingDiverged(RuntimeError):
+    """Training produced a non-finite loss or parameters; nothing of that iteration was saved."""
