@@ -32,6 +32,7 @@ def save(path: Path, tree: Any, meta: dict | None = None) -> None:
     ckpt = ocp.StandardCheckpointer()
     ckpt.save(tmp, tree)
     ckpt.wait_until_finished()
+    ckpt.close()
     if meta is not None:
         (tmp / SIDECAR).write_text(json.dumps(meta))
     old = path.with_name(path.name + ".old")
@@ -47,11 +48,14 @@ def load(path: Path, like: Any) -> Any:
     path = _complete(Path(path).absolute())
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} is missing")
+    ckpt = ocp.StandardCheckpointer()
     try:
-        tree = ocp.StandardCheckpointer().restore(path, like)
+        tree = ckpt.restore(path, like)
         tree = jax.tree.map(np.asarray, tree)  # reads every byte: a truncated file fails here
     except Exception as e:  # orbax/tensorstore raise many types for damaged files
         raise CorruptCheckpoint(path, str(e).splitlines()[0][:160] if str(e) else type(e).__name__) from e
+    finally:
+        ckpt.close()  # an unclosed checkpointer leaves async reads that complain at exit
     # Orbax hands back arrays committed to a device; jit outputs are uncommitted, and jit keys
     # its cache on that, so a restored tree would make the first reuse of a program recompile.
     return jax.tree.map(jax.numpy.asarray, tree)

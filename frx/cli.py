@@ -268,24 +268,24 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     from frx.stages import train_residual as stage
 
     run_dir, k = Path(cfg.run_dir), int(cfg.phase) - 1
+    if cfg.reward == "foresight" and k == 2:
+        _fail("ROTATE is the last phase: it has no next phase to foresee, so its foresight residual "
+              "is the constant-reward one (`reward=constant --phase 3`)")
     base_dir = run_dir / "base" / f"phase_{k + 1}"
     _need(base_dir / "params", "train-base", run_dir)
-    shaping = shaping_params = None
-    if cfg.reward == "foresight":
-        if k == 2:
-            typer.echo("frx: error: ROTATE is the last phase: it has no next phase to foresee, so its "
-                       "foresight residual is the constant-reward one (`reward=constant --phase 3`)",
-                       err=True)
-            raise typer.Exit(2)
-        from frx.stages import fit_predictor
+    import jax
 
-        net_p = _predictor(cfg)
-        pdir = _predictor_dir(run_dir, k + 1)
-        _need(pdir / "params", f"fit-predictor --phase {k + 1}", run_dir)
-        from frx import checkpoints
+    from frx.stages import fit_predictor
 
-        like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-        shaping, shaping_params = fit_predictor.shaping(net_p), checkpoints.load(pdir / "params", like)
+    # Both rewards carry the predictor hook (zeros for constant, behind a traced off-switch), so
+    # every residual run compiles the same program.
+    net_p = _predictor(cfg)
+    like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+    shaping, shaping_params = fit_predictor.shaping(net_p), jax.tree.map(
+        lambda x: jax.numpy.zeros(x.shape, x.dtype), like)
+    foresight = cfg.reward == "foresight"
+    if foresight:
+        shaping_params = _load_predictor(run_dir, k + 1, like)
     bank_path = run_dir / "demos" / f"start_{('grasp', 'insert', 'rotate')[k]}.npz"
     _need(bank_path, "collect-demos", run_dir)
     bank = state_io.load(bank_path)
@@ -294,12 +294,13 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     keys = ["task", "camera", "base", "residual", "ppo", "reward", "phase", "seed", "foresight.token",
             "foresight.heads"]
     inputs = [base_dir / "params", bank_path] + ([_predictor_dir(run_dir, k + 1) / "params"]
-                                                 if shaping is not None else [])
+                                                 if foresight else [])
     if _fresh(cfg, "train-residual", out, keys, inputs, force):
         return
     m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),
                   int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size),
-                  checkpoint_every=int(r.checkpoint_every), shaping=shaping, shaping_params=shaping_params)
+                  checkpoint_every=int(r.checkpoint_every), shaping=shaping, shaping_params=shaping_params,
+                  use_shaping=foresight)
     typer.echo(f"train-residual phase {k + 1} -> {out}: {m['samples']} samples, "
                f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
     _done(cfg, "train-residual", out, keys, inputs, {"final_success": m["final_success"],
@@ -316,6 +317,22 @@ def _predictor(cfg):
 def _predictor_dir(run_dir: Path, k: int) -> Path:
     """The predictor of boundary k -> k+1 (k 1-based)."""
     return run_dir / "predictor" / f"phase_{k}"
+
+
+def _load_predictor(run_dir: Path, k: int, like):
+    """The k -> k+1 predictor's params, refused if absent, damaged or of another boundary."""
+    from frx import checkpoints
+
+    pdir = _predictor_dir(run_dir, k)
+    _need(pdir / "params", f"fit-predictor --phase {k}", run_dir)
+    try:
+        made_for = json.loads((pdir / "metrics.json").read_text()).get("boundary")
+    except (OSError, json.JSONDecodeError):
+        made_for = None
+    if made_for != f"{k}->{k + 1}":
+        _fail(f"{pdir} holds the predictor of boundary {made_for}, not {k}->{k + 1}; re-make it with "
+              f"`frx fit-predictor --phase {k} --force run_dir={run_dir}`")
+    return checkpoints.load(pdir / "params", like)
 
 
 def _phase_below_last(cfg) -> int:
@@ -344,6 +361,8 @@ def _rollout_parts(cfg, task, run_dir: Path):
     from frx.stages import evaluate as ev
     from frx.stages.methods import load_bases
 
+    for p in _base_params(run_dir):
+        _need(p, "train-base", run_dir)
     policy, bases = load_bases(task, _flow(cfg), run_dir)
     net = ev.residual_net(**_net_sizes(cfg))
     return bases, net, lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n)
@@ -401,6 +420,8 @@ def label_rollouts(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     _need(tdir / "terminals.npz", f"collect-terminals --phase {k}", run_dir)
     # pi_{k+1}: its own foresight residual where there is a phase after it, else constant.
     reward = "foresight" if k + 1 < 3 else "constant"
+    _need(residual_dir(run_dir, reward, k + 1) / "params", f"train-residual --phase {k + 1} reward={reward}",
+          run_dir)
     out, t0 = run_dir / "labels" / f"phase_{k}", time.time()
     keys = ["task", "camera", "base", "residual", "foresight.k_rep", "foresight.label_batch", "phase", "seed"]
     inputs = _base_params(run_dir) + [tdir / "terminals.npz",
@@ -498,7 +519,8 @@ def run_cli(args: list[str]) -> int:
         run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("run_dir=")), None)
         rel = status.owner(e.path, Path(run_dir)) if run_dir and getattr(e, "path", None) else None
         if isinstance(e, errors.CorruptCheckpoint) and rel:
-            msg = msg.replace("the stage that made it", f"`frx {status.command_for(rel)} --force`")
+            msg = msg.replace("the stage that made it",
+                              f"`frx {status.command_for(rel)} --force run_dir={run_dir}`")
         typer.echo(f"frx: error: {msg}", err=True)
         return 2
     except Exception as e:
@@ -557,12 +579,13 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     cfg = _setup(config, ctx.args, debug)
     import jax
 
-    from frx import checkpoints
     from frx.stages import evaluate as stage
     from frx.stages import fit_predictor
     from frx.stages import methods as m
 
     run_dir, task = Path(cfg.run_dir), make_task(cfg)
+    for p in _base_params(run_dir):
+        _need(p, "train-base", run_dir)
     policy, bases = m.load_bases(task, _flow(cfg), run_dir)
     banks = stage.banks_from(run_dir)
     episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
@@ -606,7 +629,7 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
         pdir = _predictor_dir(run_dir, k)
         if (pdir / "params").exists():
             like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-            pp, f = checkpoints.load(pdir / "params", like), jax.jit(fit_predictor.shaping(net_p))
+            pp, f = _load_predictor(run_dir, k, like), jax.jit(fit_predictor.shaping(net_p))
             scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
     predictors = sorted(run_dir.glob("predictor/phase_*/params"))
     # Each (method, granularity) result is kept as soon as it is measured, keyed by the config and

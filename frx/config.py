@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
@@ -24,7 +25,12 @@ def load(name: str, overrides: list[str]) -> DictConfig:
         try:
             cfg = compose(config_name=name, overrides=overrides)
         except Exception as e:  # hydra's override errors are long; keep the first line
-            raise ConfigError(str(e).splitlines()[0]) from None
+            first = str(e).splitlines()[0]
+            m = re.match(r"Could not override '([^']+)'", first)
+            if m:
+                first = (f"unknown config key '{m.group(1)}' (no such key in conf/{name}.yaml or its "
+                         "scale presets); check the spelling")
+            raise ConfigError(first) from None
     validate(cfg)
     return cfg
 

@@ -10,9 +10,9 @@ class CorruptCheckpoint(ValueError):
     """A checkpoint exists but cannot be read back whole (truncated, or of another structure)."""
 
     def __init__(self, path: Path, why: str):
-        super().__init__(f"checkpoint {path} is corrupt or incomplete ({why}); delete it and re-run "
-                         "the stage that made it")
-        self.path = path
+        super().__init__(f"checkpoint {path} is corrupt or incomplete; re-make it with the stage "
+                         "that made it")
+        self.path, self.why = path, why  # the reader's own error: shown with --debug
 
 
 class TrainingDiverged(RuntimeError):

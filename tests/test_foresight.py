@@ -72,3 +72,7 @@ def test_foresight_reward_is_beta_times_p_and_zero_without_success():
     assert np.asarray(terminal_reward(success, None, None, render)).tolist() == [1.0, 0.0, 1.0, 0.0]
     none = jax.jit(lambda pp: terminal_reward(jp.zeros(4, bool), shaping, pp, render))(p)
     assert np.asarray(none).tolist() == [0.0] * 4
+    # The constant reward runs the same program with the predictor switched off: exactly beta.
+    off = jax.jit(lambda pp, use: terminal_reward(success, shaping, pp, render, use))
+    assert np.asarray(off(p, False)).tolist() == [1.0, 0.0, 1.0, 0.0]
+    np.testing.assert_array_equal(np.asarray(off(p, True)), np.array([0.25, 0.0, 0.8, 0.0], np.float32))

@@ -35,7 +35,10 @@ class ResidualContext(NamedTuple):
     trunk_params: Any
     bank: dict  # start states of the phase, leading axis = bank entry
     phase: jax.Array  # int32, 0-based
-    shaping_params: Any = None  # the foresight predictor's params (None: constant reward)
+    shaping_params: Any = None  # the foresight predictor's params
+    # bool: multiply beta by the predictor (foresight) or not (constant). A traced flag, so the
+    # constant and foresight runs of every phase share one compiled program.
+    use_shaping: Any = True
 
 
 class ResidualEnvState(NamedTuple):
@@ -73,18 +76,20 @@ Shaping = Callable[[Any, dict], jax.Array]  # (params, {view: [B, H, W, 3]}) -> 
 
 
 def terminal_reward(success: jax.Array, shaping: Shaping | None, params: Any,
-                    render: Callable[[], dict]) -> jax.Array:
+                    render: Callable[[], dict], use_shaping: Any = True) -> jax.Array:
     """beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight, paper Eq. 8), [B] float32.
 
     `render` makes the terminal observation; it and the predictor run only in steps where some
-    env succeeded (episodes end in success rarely), and the product is exactly 0 where beta is 0.
+    env succeeded (episodes end in success rarely) and `use_shaping` (traced) is on; the product
+    is exactly 0 where beta is 0, and with `use_shaping` off the reward is exactly beta.
     """
     beta = success.astype(jp.float32)
     if shaping is None:
         return beta
-    p = jax.lax.cond(jp.any(success), lambda: shaping(params, render()).astype(jp.float32),
+    use = jp.asarray(use_shaping)
+    p = jax.lax.cond(jp.any(success) & use, lambda: shaping(params, render()).astype(jp.float32),
                      lambda: jp.zeros_like(beta))
-    return jp.where(success, beta * p, 0.0)
+    return jp.where(use, jp.where(success, beta * p, 0.0), beta)
 
 
 def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha: float,
@@ -109,7 +114,7 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         action = s.base_action + alpha * residual
         nxt = task.batched.step_batch(s.task, action)
         beta = terminal_reward(nxt.success & ~s.task.done, shaping, s.ctx.shaping_params,
-                               lambda: images(nxt))
+                               lambda: images(nxt), s.ctx.use_shaping)
         done = nxt.done
         def restart(nxt):
             fresh = sample_starts(task, s.ctx.bank, s.ctx.phase, k_s, num_envs)

@@ -1,7 +1,8 @@
 """train-residual: PPO on a residual over the frozen base policy of one phase.
 
 Critic-only warm-up (actor frozen, base actions only), then joint training. Reward is
-beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight, next issue: pass `shaping`).
+beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight: `use_shaping`). Both rewards run the
+same program (the predictor sits behind a traced flag), so they compile once.
 
 Every `checkpoint_every` iterations the whole training state (params, optimiser, env batch,
 LSTM carries, RNG) is written atomically to `ckpt/`; re-running the same command resumes from it.
@@ -35,13 +36,13 @@ from frx.stages.train_base import load_policy
 def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path, flow,
         ppo_cfg: ppo.PPOConfig, warmup_iters: int, iters: int, alpha: float, seed: int,
         net_sizes: dict, bank_size: int, shaping=None, checkpoint_every: int = 10,
-        shaping_params=None) -> dict:
+        shaping_params=None, use_shaping: bool = False) -> dict:
     """`bank`: the phase's start states (state_io arrays), resampled to `bank_size`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     policy, base_params = load_policy(task, flow, base_dir)
     bank = {k: jp.asarray(v) for k, v in fixed_size_bank(bank, bank_size, seed).items()}
     ctx = ResidualContext(base_params, wrist_trunk_params(base_params), bank, jp.asarray(phase, jp.int32),
-                          shaping_params)
+                          shaping_params, jp.asarray(bool(use_shaping and shaping is not None)))
     net = residual_net(**net_sizes)
     env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping)
     ts = ppo.init(jax.random.PRNGKey(seed), env, net, ppo_cfg, ctx)
@@ -50,7 +51,7 @@ def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path,
     # Everything that shapes the trajectory except the iteration count (extending a run resumes it).
     fingerprint = hashlib.sha256(json.dumps(
         [dataclasses.asdict(ppo_cfg), warmup_iters, alpha, seed, net_sizes, bank_size, phase,
-         shaping is None], sort_keys=True, default=str).encode()).hexdigest()[:16]
+         bool(use_shaping and shaping is not None)], sort_keys=True, default=str).encode()).hexdigest()[:16]
     rows, done, prior_s = _resume(out_dir / "ckpt", fingerprint, (ts, opt))
     if done:
         ts, opt = checkpoints.load_state(out_dir / "ckpt", (ts, opt))
