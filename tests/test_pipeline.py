@@ -5,11 +5,20 @@ paths, tiny counts): collect-demos -> train-base -> train-residual (phases 1..3,
 import contextlib
 import io
 import json
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
 from typing import NamedTuple
 
+import jax
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
+from frx import checkpoints
 from frx.cli import run_cli
 
 
@@ -114,3 +123,128 @@ def test_report(run_dir):
         sum(v for k, v in s["wall_time_s"].items() if k != "total"))
     md = (run_dir / "report" / "report.md").read_text()
     assert "85.6" in md  # the paper's full-task foresight number sits beside ours
+
+
+# ---- crash safety and provenance (issue 6), on copies of the smoke run above ----------------
+
+RESIDUAL_ARGS = ["train-residual", "--phase", "2", "reward=constant", "residual.iters=5",
+                 "residual.checkpoint_every=1"]
+
+
+def _upstream_copy(run_dir, dest):
+    """A run directory holding only the demos and bases of the smoke run."""
+    dest.mkdir()
+    for name in ("demos", "base"):
+        shutil.copytree(run_dir / name, dest / name)
+    shutil.copy(run_dir / "frx_run.json", dest / "frx_run.json")
+    return dest
+
+
+def _leaves(path):
+    """Every array of an orbax checkpoint, read without a target structure."""
+    ckpt = ocp.StandardCheckpointer()
+    try:
+        tree = ckpt.restore(path)
+    finally:
+        ckpt.close()
+    return jax.tree_util.tree_flatten_with_path(tree)[0]
+
+
+def _rows(csv):
+    return max(0, len(csv.read_text().splitlines()) - 1) if csv.exists() else 0
+
+
+def test_sigkill_three_times_then_resume_is_bit_identical(run_dir, tmp_path):
+    ref = _upstream_copy(run_dir, tmp_path / "ref")
+    _frx(*RESIDUAL_ARGS, f"run_dir={ref}")
+    run = _upstream_copy(run_dir, tmp_path / "killed")
+    out = run / "residual" / "constant" / "phase_2"
+    rng = random.Random()
+    targets = sorted(rng.sample(range(1, 6), 3))  # of the 6 iterations (1 warm-up + 5 joint)
+    killed_at = []
+    for target in targets:
+        p = subprocess.Popen([sys.executable, "-m", "frx.cli", *RESIDUAL_ARGS, f"run_dir={run}",
+                              "scale=smoke"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while p.poll() is None and _rows(out / "curve.csv") < target:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.3))  # anywhere inside the next iteration or checkpoint write
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        killed_at.append((target, p.returncode))
+    assert any(rc == -signal.SIGKILL for _, rc in killed_at), killed_at
+    _frx(*RESIDUAL_ARGS, f"run_dir={run}")
+    for name in ("ckpt", "params"):
+        a, b = _leaves(ref / "residual" / "constant" / "phase_2" / name), _leaves(out / name)
+        assert [k for k, _ in a] == [k for k, _ in b]
+        for (k, x), (_, y) in zip(a, b, strict=True):
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k, killed_at)
+
+
+def test_changed_config_marks_exactly_the_downstream_stale(run_dir, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    change = "foresight.epochs=3"  # a fit-predictor setting
+    downstream = {"predictor/phase_2", "residual/foresight/phase_2", "labels/phase_1",
+                  "predictor/phase_1", "residual/foresight/phase_1", "eval"}
+    rows = json.loads(_frx("status", str(run), "--json", change).stdout)
+    assert {r["path"] for r in rows if r["state"] == "stale"} == downstream
+    assert all(r["state"] == "done" for r in rows if r["path"] not in downstream)
+    made = {p.parent: p.stat().st_mtime_ns for p in run.rglob("manifest.json")}
+    _frx("backward", f"run_dir={run}", change)
+    redone = {str(d.relative_to(run)) for d, t in made.items()
+              if (d / "manifest.json").stat().st_mtime_ns != t}
+    assert redone == downstream - {"eval"}  # evaluate is not part of backward
+    rows = json.loads(_frx("status", str(run), "--json", change).stdout)
+    assert {r["path"] for r in rows if r["state"] == "stale"} == {"eval"}
+
+
+def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameters(run_dir, tmp_path):
+    run = _upstream_copy(run_dir, tmp_path / "run")
+    bank = run / "demos" / "start_insert.npz"
+    with np.load(bank) as z:
+        rows = {k: z[k] for k in z.files}
+    rows["data.qvel"] = rows["data.qvel"].copy()
+    rows["data.qvel"][::2] = np.nan  # every other start state of INSERT is numerically dead
+    np.savez(bank, **rows)
+    _frx(*RESIDUAL_ARGS[:4], f"run_dir={run}", "residual.iters=2")
+    out = run / "residual" / "constant" / "phase_2"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["nan_resets"] > 0 and m["iterations"] == 2, m
+    curve = (out / "curve.csv").read_text().splitlines()
+    assert curve[0].endswith("nan_resets") and len(curve) == 1 + 3
+    assert sum(int(r.split(",")[-1]) for r in curve[1:]) == m["nan_resets"]
+    for k, x in _leaves(out / "params"):
+        assert np.isfinite(np.asarray(x)).all(), k
+
+
+def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(run_dir, tmp_path, monkeypatch):
+    from frx.stages import train_residual
+
+    run = _upstream_copy(run_dir, tmp_path / "run")
+    real = train_residual._programs
+
+    def poisoned(*args):
+        env, update, tx = real(*args)
+        calls = []
+
+        def update_with_nan_obs(ts, opt, critic_only):  # the third update sees a NaN observation
+            calls.append(1)
+            if len(calls) == 3:
+                ts = ts._replace(obs=jax.tree.map(
+                    lambda x: x * np.nan if np.issubdtype(x.dtype, np.floating) else x, ts.obs))
+            return update(ts, opt, critic_only)
+
+        return env, update_with_nan_obs, tx
+
+    monkeypatch.setattr(train_residual, "_programs", poisoned)
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        rc = run_cli([*RESIDUAL_ARGS, f"run_dir={run}", "scale=smoke"])
+    line = err.getvalue().strip().splitlines()[-1]
+    assert rc == 3 and "iteration 2 gave a non-finite loss or parameters" in line, err.getvalue()
+    assert "the last good checkpoint (iteration 2) is intact" in line, line
+    out = run / "residual" / "constant" / "phase_2"
+    assert not (out / "params").exists() and not (out / "manifest.json").exists()
+    assert len(checkpoints.load_meta(out / "ckpt")["rows"]) == 2
+    for k, x in _leaves(out / "ckpt"):
+        assert np.isfinite(np.asarray(x)).all() or not np.issubdtype(np.asarray(x).dtype, np.floating), k

@@ -27,7 +27,7 @@ from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.ppo import Env
 from frx.sim import state_io
-from frx.sim.wrench_task import EnvState, WrenchTask
+from frx.sim.wrench_task import EnvState, WrenchTask, finite_state
 
 
 class ResidualContext(NamedTuple):
@@ -67,8 +67,12 @@ def sample_starts(task: WrenchTask, bank: dict, phase: jax.Array, key: jax.Array
     idx = jax.random.randint(k_idx, (n,), 0, bank["variant"].shape[0])
     rows = jax.tree.map(lambda x: x[idx], bank)
     s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, template)
-    return s.replace(key=keys, done=jp.zeros(n, bool), success=jp.zeros(n, bool),
-                     phase_step=jp.zeros(n, jp.int32), nan_resets=jp.zeros(n, jp.int32),
+    # A damaged bank row (NaN state) never reaches a policy: that env starts as the fresh reset
+    # it was templated on, already done (a failed episode) and counted as a numerical reset.
+    bad = ~finite_state(s)
+    s = jax.tree.map(lambda a, b: jp.where(bad.reshape(bad.shape + (1,) * (a.ndim - 1)), a, b), template, s)
+    return s.replace(key=keys, done=bad, success=jp.zeros(n, bool),
+                     phase_step=jp.zeros(n, jp.int32), nan_resets=bad.astype(jp.int32),
                      diverged=jp.zeros(n, bool), final_phase=jp.full((n,), phase, jp.int32))
 
 
@@ -128,7 +132,8 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         obs, base_action, chunk = observe(s.ctx, es, chunk, k_b)
         # Envs the simulator reset after a NaN or a runaway this step (counted, never trained on
         # as successes: a recovered env is done with beta = 0).
-        counts = {"nan_resets": (nxt.nan_resets - s.task.nan_resets).astype(jp.float32)}
+        counts = {"nan_resets": (nxt.nan_resets - s.task.nan_resets
+                                 + jp.where(done, es.nan_resets, 0)).astype(jp.float32)}
         return ResidualEnvState(es, chunk, base_action, s.ctx), obs, beta, done, counts
 
     return Env(reset, step)

@@ -456,12 +456,13 @@ class BatchedTask:
     def step_batch(self, state: EnvState, action: jax.Array) -> EnvState:
         """vmapped step; envs that diverged are reset (one cond for the whole batch)."""
         # Check inputs too: a NaN already in the state (e.g. injected) is caught the same way.
-        state = state.replace(diverged=state.diverged | ~_finite(state))
+        state = state.replace(diverged=state.diverged | ~finite_state(state))
         state = jax.lax.cond(jp.any(state.diverged), jax.vmap(self.task.recover), lambda s: s, state)
         out = jax.vmap(self.task.step)(state, action)
         return jax.lax.cond(jp.any(out.diverged), jax.vmap(self.task.recover), lambda s: s, out)
 
 
-def _finite(state: EnvState) -> jax.Array:
+def finite_state(state: EnvState) -> jax.Array:
+    """[B] bool: the env's qpos and qvel are all finite."""
     d = state.data
     return jp.all(jp.isfinite(d.qpos), axis=-1) & jp.all(jp.isfinite(d.qvel), axis=-1)
