@@ -61,12 +61,23 @@ def read(out_dir: Path) -> dict | None:
         return None  # a corrupt manifest makes the output stale, never trusted
 
 
+def _key(path: Path, out_dir: Path) -> str:
+    """An input's path relative to the output directory, so a run directory can be moved or
+    copied whole without its manifests pointing back at the old place."""
+    return os.path.relpath(Path(path).absolute(), Path(out_dir).absolute())
+
+
+def input_path(out_dir: Path, key: str) -> Path:
+    """The input a manifest key names (absolute keys, from older manifests, stay as they are)."""
+    return Path(os.path.normpath(Path(out_dir).absolute() / key))
+
+
 def is_fresh(out_dir: Path, stage: str, config: dict, inputs: list[Path]) -> bool:
     m = read(out_dir)
     if m is None or m.get("stage") != stage or m.get("config_hash") != config_hash(config):
         return False
     try:
-        return m.get("inputs") == {str(p): fingerprint(p) for p in inputs}
+        return m.get("inputs") == {_key(p, out_dir): fingerprint(p) for p in inputs}
     except FileNotFoundError:
         return False
 
@@ -75,7 +86,8 @@ def write(out_dir: Path, stage: str, config: dict, inputs: list[Path], metrics: 
           wall_time_s: float | None = None) -> None:
     out_dir = Path(out_dir)
     doc = {"stage": stage, "config_hash": config_hash(config), "config": config,
-           "inputs": {str(p): fingerprint(p) for p in inputs}, "code": code_version(), "device": device(),
+           "inputs": {_key(p, out_dir): fingerprint(p) for p in inputs}, "code": code_version(),
+           "device": device(),
            "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_time_s": wall_time_s,
            "metrics": metrics or {}}
     tmp = out_dir / (NAME + ".tmp")

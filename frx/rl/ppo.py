@@ -108,6 +108,18 @@ def _jit_reset(env: Env):
     return jax.jit(env.reset)
 
 
+def shard(ts: TrainState, num_envs: int, devices: list | None = None) -> TrainState:
+    """Envs (state, observations, LSTM carries) split over the devices, parameters replicated:
+    the jitted update then runs data-parallel, its batch-mean losses (and so the gradients)
+    reduced across devices by XLA."""
+    from frx import parallel
+
+    envs = lambda x: parallel.shard_envs(x, num_envs, devices=devices)  # noqa: E731
+    return ts._replace(params=parallel.replicate(ts.params, devices), env_state=envs(ts.env_state),
+                       obs=envs(ts.obs), carry=envs(ts.carry), start=envs(ts.start),
+                       key=parallel.replicate(ts.key, devices), ep_return=envs(ts.ep_return))
+
+
 def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = None) -> TrainState:
     k_env, k_net, k_next = jax.random.split(key, 3)
     env_state, obs = _jit_reset(env)(k_env, ctx)

@@ -16,6 +16,7 @@ import jax.numpy as jp
 import numpy as np
 from tqdm import tqdm
 
+from frx import parallel
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
 from frx.stages.evaluate import renderer, sampler
@@ -39,7 +40,7 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     bar = tqdm(total=keep, desc=f"collect-terminals phase {phase + 1}", unit="state")
     for i in range(max_batches):
         k_start, k_roll = jax.random.split(jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i))
-        final = rollout(method, sample(bank, k_start), k_roll)
+        final = rollout(method, parallel.shard_envs(sample(bank, k_start), batch), k_roll)
         ok = np.asarray(final.success)
         attempts += ok.size
         successes += int(ok.sum())

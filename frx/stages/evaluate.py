@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+from frx import parallel
 from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.networks import ActorCritic
@@ -137,7 +138,7 @@ def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granulariti
             res, score = done[name]
         else:
             first, last = GRANULARITIES[name]
-            st = _starts(task, banks, first, last, episodes, seeds)
+            st = parallel.shard_envs(_starts(task, banks, first, last, episodes, seeds), episodes * seeds)
             final = rollout(method, st, jax.random.PRNGKey(EVAL_SEED_OFFSET - 1 - first))
             ok = np.asarray(final.success).reshape(seeds, episodes)
             rates = [float(r) for r in ok.mean(axis=1)]

@@ -13,6 +13,7 @@ import jax.numpy as jp
 import numpy as np
 from tqdm import tqdm
 
+from frx import parallel
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
 
@@ -50,7 +51,7 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
         rows = {k: jp.asarray(np.repeat(v[idx], k_rep, axis=0)) for k, v in terminals.items()}
         key = jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i)
         k_start, k_roll = jax.random.split(key)
-        final = rollout(method, starts(rows, k_start), k_roll)
+        final = rollout(method, parallel.shard_envs(starts(rows, k_start), per_batch * k_rep), k_roll)
         ok = np.asarray(final.success).reshape(per_batch, k_rep).sum(1)
         nan_resets += int(np.asarray(final.nan_resets).sum())
         m = min(per_batch, n - i)

@@ -62,10 +62,11 @@ def rows(run_dir: Path, conf=None) -> list[dict]:
         row = {"phase": phase, "stage": stage, "path": rel, "state": "missing", "metric": "", "wall_s": None}
         if m is not None:
             why = []
-            for p, fp in m.get("inputs", {}).items():
-                up = owner(Path(p), run_dir)
+            for key, fp in m.get("inputs", {}).items():
+                p = manifest.input_path(d, key)
+                up = owner(p, run_dir)
                 try:
-                    if manifest.fingerprint(Path(p)) != fp:
+                    if manifest.fingerprint(p) != fp:
                         why.append(f"input {up or p} changed")
                         continue
                 except FileNotFoundError:

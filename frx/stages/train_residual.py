@@ -23,7 +23,7 @@ import numpy as np
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
-from frx import checkpoints
+from frx import checkpoints, parallel
 from frx.errors import TrainingDiverged
 from frx.policies.encoder import wrist_trunk_params
 from frx.rl import ppo
@@ -56,6 +56,8 @@ def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path,
     if done:
         ts, opt = checkpoints.load_state(out_dir / "ckpt", (ts, opt))
         print(f"train-residual phase {phase + 1}: resuming at iteration {done} of {len(schedule)}")
+    parallel.check_batch(ppo_cfg.num_envs, "ppo.num_envs")
+    ts, opt = ppo.shard(ts, ppo_cfg.num_envs), parallel.replicate(opt)
     t0 = time.time() - prior_s
     csv = out_dir / "curve.csv"
     csv.write_text(_CSV_HEADER + "".join(",".join(map(str, r)) + "\n" for r in rows))
