@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 SCALE ?= paper
 RUN_DIR ?= runs/wrench-$(SCALE)
 
-.PHONY: install test smoke bench reproduce wheelhouse lint video
+.PHONY: install test smoke bench bench-scaling reproduce wheelhouse lint video
 
 $(BIN)/frx:
 	$(PY) -m venv $(VENV)
@@ -15,13 +15,21 @@ $(BIN)/frx:
 install: $(BIN)/frx
 
 test: install
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests --durations=25
 
 smoke: install
 	$(MAKE) reproduce SCALE=smoke RUN_DIR=runs/smoke
 
 bench: install
 	$(BIN)/frx bench scale=$(SCALE)
+
+# Multi-GPU weak scaling of env steps (with cameras) over 1, 2, 4, ... visible devices, then the
+# wall time of train-residual and label-rollouts on each device count (needs a finished run dir).
+PER_DEVICE ?= 4096
+bench-scaling: install
+	$(BIN)/frx bench scale=$(SCALE) "bench.batch_sizes=[$(PER_DEVICE)]" bench.render_only=true \
+	  bench.scaling_per_device=$(PER_DEVICE)
+	bash tools/scaling.sh $(RUN_DIR) $(SCALE)
 
 video: install
 	$(BIN)/frx video scale=$(SCALE) run_dir=$(RUN_DIR)

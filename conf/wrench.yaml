@@ -25,6 +25,7 @@ camera:
 bench:           # `frx bench` / `make bench`; batch sizes and steps come from the scale preset
   render_only: false  # skip the physics-only rows
   bounds_batch: 0     # > 0: also time physics with solver work / contacts removed at this batch
+  scaling_per_device: 0  # > 0: weak scaling over 1, 2, 4, ... devices with this many envs each
 
 video:
   episodes: 2

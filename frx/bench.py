@@ -33,8 +33,13 @@ def _program(task: WrenchTask, steps: int, render: bool):
     return run
 
 
-def measure(task: WrenchTask, batch: int, steps: int, render: bool) -> dict:
+def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: list | None = None) -> dict:
+    """Control steps/s of `batch` envs (split over `devices` when given: one SPMD program)."""
+    from frx import parallel
+
     state = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+    if devices is not None:
+        state = parallel.shard_envs(state, batch, devices=devices)
     run = _program(task, steps, render)
     t0 = time.perf_counter()
     compiled = run.lower(state).compile()
@@ -44,7 +49,20 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool) -> dict:
     jax.block_until_ready(compiled(state))
     dt = time.perf_counter() - t0
     return {"batch": batch, "render": render, "steps": steps, "compile_s": compile_s,
-            "seconds": dt, "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0])}
+            "seconds": dt, "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0]),
+            "devices": len(devices) if devices is not None else 1}
+
+
+def scaling(task: WrenchTask, per_device: int, steps: int, render: bool) -> list[dict]:
+    """Weak scaling over 1, 2, 4, ... of the visible devices (per_device envs on each): steps/s
+    and the efficiency steps/s(N) / (N * steps/s(1))."""
+    n_all, rows, n = jax.device_count(), [], 1
+    while n <= n_all:
+        r = measure(task, per_device * n, steps, render, devices=jax.devices()[:n])
+        r["efficiency"] = r["steps_per_s"] / (n * rows[0]["steps_per_s"]) if rows else 1.0
+        rows.append(r)
+        n *= 2
+    return rows
 
 
 def _variant(task: WrenchTask, **opt) -> WrenchTask:

@@ -31,6 +31,9 @@ def _fresh(cfg, stage: str, out: Path, keys: list[str], inputs: list[Path], forc
     if not force and manifest.is_fresh(out, stage, _conf(cfg, keys), inputs):
         typer.echo(f"{stage}: {out} is up to date (same config and inputs); skipped (--force redoes it)")
         return True
+    # The outputs are about to be replaced: until the new manifest is written they are not whole,
+    # so a kill from here on leaves the stage "partial", never "done" with mixed outputs.
+    (Path(out) / manifest.NAME).unlink(missing_ok=True)
     return False
 
 
@@ -175,6 +178,15 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         result["bounds"] = bounds(task, int(cfg.bench.bounds_batch), int(cfg.bench.steps))
         for r in result["bounds"]:
             typer.echo(f"  {r['case']:<40} {r['steps_per_s']:>12.0f} steps/s")
+    if cfg.bench.get("scaling_per_device"):
+        from frx.bench import scaling
+
+        per = int(cfg.bench.scaling_per_device)
+        typer.echo(f"weak scaling, {per} envs per device, both cameras:")
+        result["scaling"] = scaling(task, per, int(cfg.bench.steps), render=True)
+        for r in result["scaling"]:
+            typer.echo(f"  {r['devices']} device(s) {r['batch']:>7} envs {r['steps_per_s']:>12.0f} steps/s "
+                       f"efficiency {100 * r['efficiency']:.1f}%")
     if json_out:
         json_out.write_text(json.dumps(result, indent=2))
 
@@ -507,6 +519,11 @@ def run_cli(args: list[str]) -> int:
         r = app(args, standalone_mode=False)
     except typer.Abort:
         return 130
+    except errors.DeviceSplit as e:
+        if "--debug" in args:
+            raise
+        typer.echo(f"frx: error: {e}", err=True)
+        return 2
     except errors.TrainingDiverged as e:
         if "--debug" in args:
             raise
@@ -643,6 +660,7 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
                                                    *(q for _, _, ins in methods.values() for q in ins)}}
     partial = run_dir / "eval" / "partial.json"
+    (run_dir / "eval" / manifest.NAME).unlink(missing_ok=True)  # not whole until re-written
     try:
         kept = json.loads(partial.read_text()) if partial.exists() else {}
     except json.JSONDecodeError:

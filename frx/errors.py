@@ -17,3 +17,7 @@ class CorruptCheckpoint(ValueError):
 
 class TrainingDiverged(RuntimeError):
     """Training produced a non-finite loss or parameters; nothing of that iteration was saved."""
+
+
+class DeviceSplit(ValueError):
+    """An env batch that does not divide evenly over the devices."""

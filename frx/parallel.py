@@ -30,6 +30,7 @@ def shard_envs(tree: Any, batch: int, axis: int = 0, devices: list | None = None
     devices = devices if devices is not None else jax.devices()
     if len(devices) == 1:
         return tree
+    check_batch(batch, "the env batch", len(devices))
     m = mesh(devices)
 
     def place(x):
@@ -50,7 +51,10 @@ def replicate(tree: Any, devices: list | None = None) -> Any:
     return jax.device_put(tree, NamedSharding(mesh(devices), PartitionSpec()))
 
 
-def check_batch(batch: int, what: str) -> None:
+def check_batch(batch: int, what: str, n: int | None = None) -> None:
     """Each device must hold the same number of envs."""
-    if batch % count():
-        raise ValueError(f"{what}={batch} does not split over {count()} devices; use a multiple of {count()}")
+    from frx.errors import DeviceSplit
+
+    n = n or count()
+    if batch % n:
+        raise DeviceSplit(f"{what}={batch} does not split evenly over {n} devices; use a multiple of {n}")
