@@ -29,6 +29,8 @@ def save(path: Path, tree: Any, meta: dict | None = None) -> None:
     path = Path(path).absolute()
     tmp = path.with_name(path.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
+    # Host copies: a checkpoint written on N devices carries no sharding and restores on any count.
+    tree = jax.tree.map(lambda x: np.asarray(x) if isinstance(x, jax.Array) else x, tree)
     ckpt = ocp.StandardCheckpointer()
     ckpt.save(tmp, tree)
     ckpt.wait_until_finished()

@@ -45,6 +45,10 @@ CHILD = textwrap.dedent('''
         out[f"ppo_{n}"] = {"params": err(ts.params, ref.params), "env": err(ts.env_state, ref.env_state),
                            "return": abs(float(m["mean_return"]) - float(m_ref["mean_return"]))}
 
+    # A checkpoint written from 4 devices must restore in a 1-device process (the parent).
+    from frx import checkpoints
+    checkpoints.save(sys.argv[4], {"obs": ts.obs, "params": ts.params})
+    np.save(sys.argv[4] + ".obs.npy", np.asarray(ts.obs))
     print("ppo part", time.time() - t0, file=sys.stderr)
     if sys.argv[3] != "1":
         print(json.dumps(out))
@@ -73,8 +77,10 @@ CHILD = textwrap.dedent('''
 ''')
 
 
-def test_sharded_envs_match_one_device():
+def test_sharded_envs_match_one_device(tmp_path):
     import json
+
+    import numpy as np
 
     tests_dir = os.path.dirname(os.path.abspath(__file__))
     cache = os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))
@@ -83,13 +89,22 @@ def test_sharded_envs_match_one_device():
     # The MJX part compiles the task's step twice on 4 host devices (~2.5 min on a 2-core CPU):
     # opt-in with FRX_TEST_MJX_SHARDING=1 (measured result in NOTES.md); the PPO part always runs.
     mjx = os.environ.get("FRX_TEST_MJX_SHARDING", "0")
-    r = subprocess.run([sys.executable, "-c", CHILD, cache, tests_dir, mjx], capture_output=True, text=True,
-                       env=env)
+    ckpt = str(tmp_path / "sharded_ckpt")
+    r = subprocess.run([sys.executable, "-c", CHILD, cache, tests_dir, mjx, ckpt], capture_output=True,
+                       text=True, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     for n in (2, 4):
         # Same keys, same program; only the order of cross-device float reductions differs.
         assert out[f"ppo_{n}"]["params"] < 1e-5 and out[f"ppo_{n}"]["env"] < 1e-5, out
         assert out[f"ppo_{n}"]["return"] < 1e-5, out
+    import orbax.checkpoint as ocp
+
+    c = ocp.StandardCheckpointer()
+    try:
+        restored = c.restore(ckpt)
+    finally:
+        c.close()
+    assert np.array_equal(np.asarray(restored["obs"]), np.load(ckpt + ".obs.npy"))
     if mjx == "1":
         assert out["mjx_4"]["qpos"] < 1e-6 and out["mjx_4"]["qvel"] < 1e-4, out

@@ -58,6 +58,8 @@ def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path,
         print(f"train-residual phase {phase + 1}: resuming at iteration {done} of {len(schedule)}")
     parallel.check_batch(ppo_cfg.num_envs, "ppo.num_envs")
     ts, opt = ppo.shard(ts, ppo_cfg.num_envs), parallel.replicate(opt)
+    # Frozen params and the start bank are shared by all envs: replicated, whatever their shapes.
+    ts = ts._replace(env_state=ts.env_state._replace(ctx=parallel.replicate(ts.env_state.ctx)))
     t0 = time.time() - prior_s
     csv = out_dir / "curve.csv"
     csv.write_text(_CSV_HEADER + "".join(",".join(map(str, r)) + "\n" for r in rows))
