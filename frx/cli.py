@@ -360,6 +360,11 @@ def _base_params(run_dir: Path) -> list[Path]:
     return [run_dir / "base" / n / "params" for n in ("phase_1", "phase_2", "phase_3", "e2e")]
 
 
+def _need_bases(run_dir: Path) -> None:
+    for p in _base_params(run_dir):
+        _need(p, "train-base", run_dir)
+
+
 def _phase_args(ctx, phase):
     return list(ctx.args) + ([f"phase={phase}"] if phase is not None else [])
 
@@ -373,8 +378,7 @@ def _rollout_parts(cfg, task, run_dir: Path):
     from frx.stages import evaluate as ev
     from frx.stages.methods import load_bases
 
-    for p in _base_params(run_dir):
-        _need(p, "train-base", run_dir)
+    _need_bases(run_dir)
     policy, bases = load_bases(task, _flow(cfg), run_dir)
     net = ev.residual_net(**_net_sizes(cfg))
     return bases, net, lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n)
@@ -511,7 +515,8 @@ def backward_plan(n_phases: int = 3) -> list[list[str]]:
 
 def run_cli(args: list[str]) -> int:
     """Run one `frx` command in this process and return its exit code. Known failures (a missing
-    or damaged artifact, a NaN stop) print one line and give exit code 2; `--debug` re-raises."""
+    or damaged artifact; a NaN stop) print one line and give exit code 2 (3 for a NaN stop);
+    `--debug` re-raises."""
     from frx import errors
     from frx.stages import status
 
@@ -519,27 +524,18 @@ def run_cli(args: list[str]) -> int:
         r = app(args, standalone_mode=False)
     except typer.Abort:
         return 130
-    except errors.DeviceSplit as e:
-        if "--debug" in args:
-            raise
-        typer.echo(f"frx: error: {e}", err=True)
-        return 2
-    except errors.TrainingDiverged as e:
-        if "--debug" in args:
-            raise
-        typer.echo(f"frx: error: {e}", err=True)
-        return 3
-    except (FileNotFoundError, errors.CorruptCheckpoint) as e:
+    except (errors.DeviceSplit, errors.TrainingDiverged, FileNotFoundError, errors.CorruptCheckpoint) as e:
         if "--debug" in args:
             raise
         msg = str(e)
-        run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("run_dir=")), None)
-        rel = status.owner(e.path, Path(run_dir)) if run_dir and getattr(e, "path", None) else None
-        if isinstance(e, errors.CorruptCheckpoint) and rel:
-            msg = msg.replace("the stage that made it",
-                              f"`frx {status.command_for(rel)} --force run_dir={run_dir}`")
+        if isinstance(e, errors.CorruptCheckpoint):  # name the stage that re-makes it
+            run_dir = next((a.split("=", 1)[1] for a in args if a.startswith("run_dir=")), None)
+            rel = status.owner(e.path, Path(run_dir)) if run_dir else None
+            if rel:
+                msg = msg.replace("the stage that made it",
+                                  f"`frx {status.command_for(rel)} --force run_dir={run_dir}`")
         typer.echo(f"frx: error: {msg}", err=True)
-        return 2
+        return 3 if isinstance(e, errors.TrainingDiverged) else 2
     except Exception as e:
         if hasattr(e, "show") and hasattr(e, "exit_code"):  # click's usage errors (typer vendors click)
             e.show()
@@ -601,8 +597,7 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     from frx.stages import methods as m
 
     run_dir, task = Path(cfg.run_dir), make_task(cfg)
-    for p in _base_params(run_dir):
-        _need(p, "train-base", run_dir)
+    _need_bases(run_dir)
     policy, bases = m.load_bases(task, _flow(cfg), run_dir)
     banks = stage.banks_from(run_dir)
     episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
@@ -678,9 +673,7 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
         def on_result(g, res, score, name=name, entry=entry):
             entry["results"][g] = [res, score]
             partial.parent.mkdir(parents=True, exist_ok=True)
-            tmp = partial.with_suffix(".tmp")
-            tmp.write_text(json.dumps(kept))
-            os.replace(tmp, partial)
+            manifest.write_text_atomic(partial, json.dumps(kept))
             bar.set_postfix_str(f"{name}/{g} {100 * res[0]:.1f}%")
             bar.update(1)
         done = {g: tuple(v) for g, v in entry["results"].items() if g in grans}

@@ -90,9 +90,15 @@ def write(out_dir: Path, stage: str, config: dict, inputs: list[Path], metrics: 
            "device": device(),
            "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_time_s": wall_time_s,
            "metrics": metrics or {}}
-    tmp = out_dir / (NAME + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, default=str))
-    os.replace(tmp, out_dir / NAME)
+    write_text_atomic(out_dir / NAME, json.dumps(doc, indent=2, default=str))
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write beside `path`, then rename: a reader never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 RUN_MARKER = "frx_run.json"
@@ -102,9 +108,7 @@ def mark_run(run_dir: Path, task: str, scale: str) -> None:
     """Record which task (and scale) a run directory's artifacts belong to, once."""
     f = Path(run_dir) / RUN_MARKER
     if not f.exists():
-        tmp = f.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"task": task, "scale": scale}))
-        os.replace(tmp, f)
+        write_text_atomic(f, json.dumps({"task": task, "scale": scale}))
 
 
 def _marker(run_dir: Path) -> dict:
