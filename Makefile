@@ -35,15 +35,13 @@ video: install
 	$(BIN)/frx video scale=$(SCALE) run_dir=$(RUN_DIR)
 
 # From an empty run directory: demos, base policies, the constant-reward baseline for every
-# phase, backward foresight induction (Algorithm 1), evaluation of all methods, the report. Every stage skips
-# itself when its outputs are up to date, so an interrupted `make reproduce` resumes.
+# phase, evaluate, backward foresight induction (Algorithm 1), evaluate (adds the foresight rows),
+# the report -- all in one process (`frx reproduce`), so stages share compiled programs. Every stage
+# skips itself when its outputs are up to date, so an interrupted `make reproduce` resumes.
+# EXTRA adds overrides, e.g. EXTRA="ppo.num_envs=1024 ppo.rollout_len=32".
+EXTRA ?=
 reproduce: install
-	$(BIN)/frx collect-demos scale=$(SCALE) run_dir=$(RUN_DIR)
-	$(BIN)/frx train-base scale=$(SCALE) run_dir=$(RUN_DIR)
-	for k in 1 2 3; do $(BIN)/frx train-residual --phase $$k reward=constant scale=$(SCALE) run_dir=$(RUN_DIR) || exit 1; done
-	$(BIN)/frx backward scale=$(SCALE) run_dir=$(RUN_DIR)
-	$(BIN)/frx evaluate scale=$(SCALE) run_dir=$(RUN_DIR)
-	$(BIN)/frx report scale=$(SCALE) run_dir=$(RUN_DIR)
+	$(BIN)/frx reproduce scale=$(SCALE) run_dir=$(RUN_DIR) $(EXTRA)
 
 lint: install
 	$(BIN)/ruff check frx tests

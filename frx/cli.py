@@ -544,33 +544,74 @@ def run_cli(args: list[str]) -> int:
     return r if isinstance(r, int) else 0
 
 
-@app.command("backward", context_settings=_EXTRA)
-def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
-             plan_only: bool = typer.Option(False, "--plan", help="print the stages, run nothing"),
-             isolate: bool = typer.Option(False, "--isolate",
-                                          help="run each stage in its own process")) -> None:
-    """Backward foresight induction (Algorithm 1), k = K..1, through the stage artifacts.
-    Re-running it after completion does no work; an interrupted stage resumes."""
+def reproduce_plan(n_phases: int = 3) -> list[list[str]]:
+    """`make reproduce` as stage commands: demos, bases, the constant-reward baseline of every
+    phase, a first evaluation (base and residual rows; Table II's issue-3 part, kept in
+    eval/partial.json so the second pass only adds the foresight rows), backward foresight
+    induction, the full evaluation and the report."""
+    return [["collect-demos"], ["train-base"],
+            *(["train-residual", "--phase", str(k), "reward=constant"] for k in range(1, n_phases + 1)),
+            ["evaluate"], *backward_plan(n_phases)[3:], ["evaluate"], ["report"]]
+
+
+def _run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str], debug: bool,
+              plan_only: bool, isolate: bool) -> list[tuple[str, float]]:
+    """Run stage commands in order, in this process (compiled programs are shared between
+    stages) or each in its own (`isolate`); stop at the first failure with its exit code."""
     import subprocess
     import time
 
-    cfg = _setup(config, ctx.args, debug)  # fail on a bad override before any stage starts
-    plan = backward_plan()
-    overrides = [a for a in ctx.args if not a.startswith("phase=") and not a.startswith("reward=")]
-    t0 = time.time()
+    times = []
     for i, stage_args in enumerate(plan, 1):
         cmd = [*stage_args, "--config", config, *overrides] + (["--debug"] if debug else [])
-        typer.echo(f"backward [{i}/{len(plan)}] frx {' '.join(cmd)}")
+        typer.echo(f"{name} [{i}/{len(plan)}] frx {' '.join(cmd)}")
         if plan_only:
             continue
+        t = time.time()
         rc = (subprocess.run([sys.executable, "-m", "frx.cli", *cmd]).returncode if isolate
               else run_cli(cmd))
+        times.append((" ".join(stage_args), time.time() - t))
         if rc != 0:
-            typer.echo(f"frx: error: backward stopped at stage {i} (`frx {' '.join(stage_args)}`, exit "
-                       f"{rc}); fix it and re-run backward: finished stages are skipped", err=True)
+            typer.echo(f"frx: error: {name} stopped at stage {i} (`frx {' '.join(stage_args)}`, exit "
+                       f"{rc}); fix it and re-run {name}: finished stages are skipped", err=True)
             raise typer.Exit(rc)
+    return times
+
+
+PLAN = typer.Option(False, "--plan", help="print the stages, run nothing")
+ISOLATE = typer.Option(False, "--isolate", help="run each stage in its own process")
+
+
+@app.command("backward", context_settings=_EXTRA)
+def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+             plan_only: bool = PLAN, isolate: bool = ISOLATE) -> None:
+    """Backward foresight induction (Algorithm 1), k = K..1, through the stage artifacts.
+    Re-running it after completion does no work; an interrupted stage resumes."""
+    import time
+
+    cfg = _setup(config, ctx.args, debug)  # fail on a bad override before any stage starts
+    overrides = [a for a in ctx.args if not a.startswith("phase=") and not a.startswith("reward=")]
+    t0 = time.time()
+    _run_plan("backward", backward_plan(), config, overrides, debug, plan_only, isolate)
     if not plan_only:
         typer.echo(f"backward: done in {time.time() - t0:.0f}s -> {cfg.run_dir}")
+
+
+@app.command("reproduce", context_settings=_EXTRA)
+def reproduce(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
+              plan_only: bool = PLAN, isolate: bool = ISOLATE) -> None:
+    """From an empty run directory to the report (what `make reproduce` runs): demos, bases,
+    constant-reward residuals, evaluate, backward, evaluate, report. Finished stages are
+    skipped and an interrupted one resumes, so a run cut by a time limit goes on where it stopped."""
+    import time
+
+    cfg = _setup(config, ctx.args, debug)
+    overrides = [a for a in ctx.args if not a.startswith("phase=") and not a.startswith("reward=")]
+    t0 = time.time()
+    times = _run_plan("reproduce", reproduce_plan(), config, overrides, debug, plan_only, isolate)
+    if not plan_only:
+        rows = "\n".join(f"  {t:7.1f} s  {s}" for s, t in times)
+        typer.echo(f"reproduce: done in {time.time() - t0:.0f}s -> {cfg.run_dir}/report/report.md\n{rows}")
 
 
 def _granularities(cfg) -> list[str]:

@@ -64,6 +64,9 @@ print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") |
           step resw "${cli[@]}" train-residual --phase "$k" reward=constant scale=$SCALE run_dir="$RUN" ${RES_ARGS:-} ;;
     res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE \
              run_dir="$RUN" ${RES_ARGS:-} ;;
+    # reproduce: the whole `make reproduce` in one process; a call cut at DEADLINE leaves finished
+    # stages (and residual checkpoints) behind, so the same step in the next call goes on.
+    reproduce) rm -f "$RUN/.done-reproduce"; step reproduce "${cli[@]}" reproduce scale=$SCALE run_dir="$RUN" ${RES_ARGS:-} ;;
     backward) step backward "${cli[@]}" backward scale=$SCALE run_dir="$RUN" ;;
     # eval: EVAL_ARGS may narrow eval.granularities; eval-all then measures the rest (each
     # (method, granularity) result is kept as it lands, so the two share the finished ones).
