@@ -555,7 +555,7 @@ def reproduce_plan(n_phases: int = 3) -> list[list[str]]:
 
 
 def _run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str], debug: bool,
-              plan_only: bool, isolate: bool) -> list[tuple[str, float]]:
+              plan_only: bool, isolate: bool, clock=None) -> list[tuple[str, float]]:
     """Run stage commands in order, in this process (compiled programs are shared between
     stages) or each in its own (`isolate`); stop at the first failure with its exit code."""
     import subprocess
@@ -568,9 +568,13 @@ def _run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str
         if plan_only:
             continue
         t = time.time()
+        if clock is not None:
+            clock.begin(" ".join(stage_args))
         rc = (subprocess.run([sys.executable, "-m", "frx.cli", *cmd]).returncode if isolate
               else run_cli(cmd))
         times.append((" ".join(stage_args), time.time() - t))
+        if clock is not None:
+            clock.end()
         if rc != 0:
             typer.echo(f"frx: error: {name} stopped at stage {i} (`frx {' '.join(stage_args)}`, exit "
                        f"{rc}); fix it and re-run {name}: finished stages are skipped", err=True)
@@ -605,10 +609,19 @@ def reproduce(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
     skipped and an interrupted one resumes, so a run cut by a time limit goes on where it stopped."""
     import time
 
+    from frx.manifest import WallClock
+
     cfg = _setup(config, ctx.args, debug)
     overrides = [a for a in ctx.args if not a.startswith("phase=") and not a.startswith("reward=")]
     t0 = time.time()
-    times = _run_plan("reproduce", reproduce_plan(), config, overrides, debug, plan_only, isolate)
+    # Every invocation's wall time goes to RUN_DIR/reproduce_times.json (kept up to date while it
+    # runs, so a run killed at a time limit still counts what it spent); the report sums them.
+    clock = None if plan_only else WallClock(Path(cfg.run_dir) / "reproduce_times.json")
+    try:
+        times = _run_plan("reproduce", reproduce_plan(), config, overrides, debug, plan_only, isolate, clock)
+    finally:
+        if clock is not None:
+            clock.stop()
     if not plan_only:
         rows = "\n".join(f"  {t:7.1f} s  {s}" for s, t in times)
         typer.echo(f"reproduce: done in {time.time() - t0:.0f}s -> {cfg.run_dir}/report/report.md\n{rows}")

@@ -42,8 +42,12 @@ def summarize(run_dir: Path, scale: str) -> dict:
     manifests = {str(p.parent.relative_to(run_dir)): manifest.read(p.parent)
                  for p in sorted(run_dir.rglob(manifest.NAME))}
     manifests = {k: v for k, v in manifests.items() if v}
-    walls = {k: round(float(v["wall_time_s"]), 1) for k, v in manifests.items() if v.get("wall_time_s")}
-    walls["total"] = round(sum(walls.values()), 1)
+    # `frx reproduce` logs every invocation's wall time (resumed ones added up, killed ones
+    # included); without that log, each artifact's own stage time from its manifest.
+    walls = manifest.wall_times(run_dir / "reproduce_times.json")
+    if walls is None:
+        walls = {k: round(float(v["wall_time_s"]), 1) for k, v in manifests.items() if v.get("wall_time_s")}
+        walls["total"] = round(sum(walls.values()), 1)
     pick = lambda field: Counter(v.get(field, "unknown") for v in manifests.values()).most_common(1)  # noqa: E731
     ev = _json(run_dir / "eval" / "metrics.json") or {"success": {}, "terminal_score": {}}
     success = {m: {g: r[:2] for g, r in grans.items()} for m, grans in ev["success"].items()}
