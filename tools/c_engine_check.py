@@ -52,6 +52,8 @@ reset = jax.jit(task.reset)
 def episode(seed: int, depth: float, run_out: bool) -> tuple[str, int]:
     s = reset(jax.random.PRNGKey(seed))
     m, d = task.to_mujoco(s)
+    if os.environ.get("FRX_SOLVER"):  # e.g. FRX_SOLVER=4,4: solver / line-search iterations
+        m.opt.iterations, m.opt.ls_iterations = map(int, os.environ["FRX_SOLVER"].split(","))
     for _ in range(sum(task.config.horizons)):
         s, ctrl = pre(s, d.qpos, d.qvel, d.xpos, d.xquat, depth)
         d.ctrl[:] = np.asarray(ctrl)
