@@ -26,6 +26,7 @@ bench:           # `frx bench` / `make bench`; batch sizes and steps come from t
   render_only: false  # skip the physics-only rows
   bounds_batch: 0     # > 0: also time physics with solver work / contacts removed at this batch
   scaling_per_device: 0  # > 0: weak scaling over 1, 2, 4, ... devices with this many envs each
+  policy_batch: 0   # > 0: also time the residual env (cameras + base policy) at this batch
 
 video:
   episodes: 2

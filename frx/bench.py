@@ -1,4 +1,5 @@
-"""Env throughput: control steps/s vs batch size, physics only and with both cameras."""
+"""Env throughput: control steps/s vs batch size, physics only, with both cameras, and with the
+base policy in the loop (the residual env as PPO and evaluation see it)."""
 
 from __future__ import annotations
 
@@ -51,6 +52,48 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: lis
     return {"batch": batch, "render": render, "steps": steps, "compile_s": compile_s,
             "seconds": dt, "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0]),
             "devices": len(devices) if devices is not None else 1}
+
+
+def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int) -> dict:
+    """Control steps/s of the residual env with a zero residual: both cameras every step, the
+    base policy re-planning its H-step chunks (flow sampling), the frozen wrist features, and
+    finished episodes restarting from a bank. Untrained base params: the cost is the same."""
+    from frx.policies.encoder import wrist_trunk_params
+    from frx.rl.residual_env import ResidualContext, make_env
+    from frx.sim import state_io
+
+    key = jax.random.PRNGKey(0)
+    starts = jax.jit(task.batched.reset)(jax.random.split(key, batch))
+    bank = {k: jp.asarray(v) for k, v in state_io.to_arrays(starts).items()}
+    imgs = jax.jit(jax.vmap(task.images))(starts)
+    obs = {"third": imgs["third"][:1], "wrist": imgs["wrist"][:1],
+           "proprio": jax.vmap(task.proprio)(starts)[:1]}
+    params = jax.jit(policy.init)(key, obs)
+    ctx = ResidualContext(params, wrist_trunk_params(params), bank, jp.asarray(0, jp.int32))
+    env = make_env(task, policy, batch, alpha=0.1)
+    zero = jp.zeros((batch, 7))
+
+    @jax.jit
+    def run(state, key):
+        def body(carry, k):
+            s, acc = carry
+            s, o, r, _, *_ = env.step(s, zero, k)
+            return (s, acc + r.sum() + o["wrist_feat"].sum()), None
+
+        (state, acc), _ = jax.lax.scan(body, (state, jp.zeros(())), jax.random.split(key, steps))
+        return state, acc
+
+    state, _ = jax.jit(env.reset)(key, ctx)
+    t0 = time.perf_counter()
+    compiled = run.lower(state, key).compile()
+    compile_s = time.perf_counter() - t0
+    state, acc = compiled(state, key)  # warm-up
+    jax.block_until_ready(acc)
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(state, jax.random.PRNGKey(1))[1])
+    dt = time.perf_counter() - t0
+    return {"batch": batch, "steps": steps, "compile_s": compile_s, "seconds": dt,
+            "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0])}
 
 
 def scaling(task: WrenchTask, per_device: int, steps: int, render: bool) -> list[dict]:

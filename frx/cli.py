@@ -178,6 +178,15 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         result["bounds"] = bounds(task, int(cfg.bench.bounds_batch), int(cfg.bench.steps))
         for r in result["bounds"]:
             typer.echo(f"  {r['case']:<40} {r['steps_per_s']:>12.0f} steps/s")
+    if cfg.bench.get("policy_batch"):
+        from frx.bench import measure_policy_loop
+        from frx.stages.train_base import make_policy
+
+        r = measure_policy_loop(task, make_policy(_flow(cfg)), int(cfg.bench.policy_batch),
+                                int(cfg.bench.steps))
+        result["policy_loop"] = r
+        typer.echo(f"with the base policy in the loop (residual env, zero residual), {r['batch']} envs: "
+                   f"{r['steps_per_s']:.0f} steps/s (compile {r['compile_s']:.1f} s)")
     if cfg.bench.get("scaling_per_device"):
         from frx.bench import scaling
 
