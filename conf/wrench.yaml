@@ -51,11 +51,11 @@ residual:
 
 foresight:       # collect-terminals, label-rollouts, fit-predictor (paper Sec. VI-A, Alg. 2)
   terminals: 2560        # N successful terminal states per boundary
-  batch: 512             # collect-terminals episodes per device batch
+  batch: 2048            # collect-terminals episodes per device batch (= eval E x S: one shared program)
   max_batches: 64        # give up after this many batches (the base may rarely succeed)
   top_up_with_expert: false  # fill a shortfall with expert boundary states (smoke scale only)
   k_rep: 5               # label rollouts per terminal state
-  label_batch: 2560      # envs per label-rollouts device batch
+  label_batch: 2048      # envs per label-rollouts device batch (= eval E x S: one shared program)
   epochs: 20
   fit_batch: 128
   lr: 3.0e-4

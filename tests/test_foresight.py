@@ -76,3 +76,35 @@ def test_foresight_reward_is_beta_times_p_and_zero_without_success():
     off = jax.jit(lambda pp, use: terminal_reward(success, shaping, pp, render, use))
     assert np.asarray(off(p, False)).tolist() == [1.0, 0.0, 1.0, 0.0]
     np.testing.assert_array_equal(np.asarray(off(p, True)), np.array([0.25, 0.0, 0.8, 0.0], np.float32))
+
+
+def test_label_rollouts_count_each_state_k_rep_times_with_a_padded_batch(tmp_path, monkeypatch):
+    """kappa_i counts exactly the K_rep copies of state i, also when the rollout batch
+    (label_batch) is not a multiple of K_rep (padding rows are dropped) and n is not a multiple
+    of the states per batch (the last batch wraps)."""
+    from types import SimpleNamespace
+
+    from frx.stages import label_rollouts
+
+    n, k_rep, batch = 7, 5, 16  # 3 states (15 envs + 1 pad) per batch, 3 batches
+    sizes = []
+    monkeypatch.setattr(label_rollouts, "_starts", lambda task: lambda rows, phase, key: rows)
+
+    def make_rollout(size):
+        sizes.append(size)
+
+        def rollout(method, start, key):
+            # Copy j of state i succeeds iff j < i % (k_rep + 1): kappa_i = min(i % 6, 5). The copy
+            # index is recovered from a running count of the rows with the same state id.
+            ids = np.asarray(start["variant"])
+            copy = np.array([(ids[:j] == ids[j]).sum() for j in range(ids.size)])
+            ok = copy < ids % (k_rep + 1)
+            return SimpleNamespace(success=jp.asarray(ok), nan_resets=jp.zeros(ids.size, jp.int32))
+        return rollout
+
+    terminals = {"variant": np.arange(n, dtype=np.int32)}
+    m = label_rollouts.run(None, make_rollout, None, terminals, 1, k_rep, batch, 0, tmp_path)
+    kappa = np.load(tmp_path / "labels.npz")["kappa"]
+    assert sizes == [batch]
+    np.testing.assert_array_equal(kappa, np.minimum(np.arange(n) % 6, 5))
+    assert m["kappa_histogram"] == np.bincount(kappa, minlength=k_rep + 1).tolist()

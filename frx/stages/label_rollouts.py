@@ -40,7 +40,11 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
     out_dir.mkdir(parents=True, exist_ok=True)
     n = terminals["variant"].shape[0]
     per_batch = max(1, batch // k_rep)  # terminal states per device batch (x k_rep envs)
-    rollout = make_rollout(per_batch * k_rep)
+    # The rollout runs exactly `batch` envs (the k_rep copies padded with repeats of the first
+    # rows, whose outcomes are dropped), so with label_batch = evaluate's E x S the two stages
+    # (and collect-terminals) share one compiled program.
+    size = max(batch, per_batch * k_rep)
+    rollout = make_rollout(size)
     starts = lambda rows, key: _starts(task)(rows, jp.asarray(next_phase), key)  # noqa: E731
 
     kappa = np.zeros(n, np.int32)
@@ -48,12 +52,14 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
     t0 = time.time()
     for i in tqdm(range(0, n, per_batch), desc=f"label-rollouts phase {next_phase}", unit="batch"):
         idx = np.arange(i, i + per_batch) % n  # the last batch wraps; extra rows are dropped
-        rows = {k: jp.asarray(np.repeat(v[idx], k_rep, axis=0)) for k, v in terminals.items()}
+        rep = np.repeat(idx, k_rep)
+        rep = np.concatenate([rep, rep[:size - rep.size]])
+        rows = {k: jp.asarray(v[rep]) for k, v in terminals.items()}
         key = jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i)
         k_start, k_roll = jax.random.split(key)
-        final = rollout(method, parallel.shard_envs(starts(rows, k_start), per_batch * k_rep), k_roll)
-        ok = np.asarray(final.success).reshape(per_batch, k_rep).sum(1)
-        nan_resets += int(np.asarray(final.nan_resets).sum())
+        final = rollout(method, parallel.shard_envs(starts(rows, k_start), size), k_roll)
+        ok = np.asarray(final.success)[:per_batch * k_rep].reshape(per_batch, k_rep).sum(1)
+        nan_resets += int(np.asarray(final.nan_resets)[:per_batch * k_rep].sum())
         m = min(per_batch, n - i)
         kappa[i:i + m] = ok[:m]
     hist = np.bincount(kappa, minlength=k_rep + 1)
