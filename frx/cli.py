@@ -318,6 +318,10 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
                                                  if foresight else [])
     if _fresh(cfg, "train-residual", out, keys, inputs, force):
         return
+    if force:  # redo means from iteration 0, not a resume from a finished checkpoint
+        import shutil
+
+        shutil.rmtree(out / "ckpt", ignore_errors=True)
     m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),
                   int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size),
                   checkpoint_every=int(r.checkpoint_every), shaping=shaping, shaping_params=shaping_params,

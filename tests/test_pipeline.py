@@ -73,6 +73,11 @@ def test_train_residual(run_dir, phase):
     rows = (out / "curve.csv").read_text().splitlines()
     assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
     assert (out / "params").is_dir()
+    if phase == 3:  # --force trains again from iteration 0 (not a resume of the finished ckpt)
+        _frx("train-residual", "--phase", "3", "reward=constant", f"run_dir={run_dir}", "--force")
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["resumed_at_iteration"] is None
+        assert len((out / "curve.csv").read_text().splitlines()) == 1 + 2
 
 
 def test_backward(run_dir):
