@@ -595,6 +595,11 @@ def _run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str
     return times
 
 
+def _plan_overrides(args: list[str]) -> list[str]:
+    """A plan's overrides for every stage: each stage command sets its own phase and reward."""
+    return [a for a in args if not a.startswith("phase=") and not a.startswith("reward=")]
+
+
 PLAN = typer.Option(False, "--plan", help="print the stages, run nothing")
 ISOLATE = typer.Option(False, "--isolate", help="run each stage in its own process")
 
@@ -607,7 +612,7 @@ def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
     import time
 
     cfg = _setup(config, ctx.args, debug)  # fail on a bad override before any stage starts
-    overrides = [a for a in ctx.args if not a.startswith("phase=") and not a.startswith("reward=")]
+    overrides = _plan_overrides(ctx.args)
     t0 = time.time()
     _run_plan("backward", backward_plan(), config, overrides, debug, plan_only, isolate)
     if not plan_only:
@@ -625,7 +630,7 @@ def reproduce(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
     from frx.manifest import WallClock
 
     cfg = _setup(config, ctx.args, debug)
-    overrides = [a for a in ctx.args if not a.startswith("phase=") and not a.startswith("reward=")]
+    overrides = _plan_overrides(ctx.args)
     t0 = time.time()
     # Every invocation's wall time goes to RUN_DIR/reproduce_times.json (kept up to date while it
     # runs, so a run killed at a time limit still counts what it spent); the report sums them.

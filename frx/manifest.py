@@ -167,13 +167,15 @@ class WallClock:
             write_text_atomic(self.path, json.dumps(self.log, indent=1))
 
     def begin(self, stage: str) -> None:
-        self.current = (stage, time.time())
+        with self._lock:
+            self.current = (stage, time.time())
         self._write()
 
     def end(self) -> None:
-        name, t = self.current
-        self.done[name] = self.done.get(name, 0.0) + time.time() - t
-        self.current = None
+        with self._lock:  # the heartbeat never sees the stage both done and in flight
+            name, t = self.current
+            self.done[name] = self.done.get(name, 0.0) + time.time() - t
+            self.current = None
         self._write()
 
     def stop(self) -> None:
