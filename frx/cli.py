@@ -709,24 +709,28 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     # Table III: the boundary predictors score each method's terminal states where they exist.
     net_p, scorers = _predictor(cfg), {}
     images = stage.renderer(task)
-    for k, gran in ((1, "grasp"), (2, "insert")):
+    for k, gran in zip((1, 2), stage.SCORED_GRANULARITIES, strict=True):
         pdir = _predictor_dir(run_dir, k)
         if (pdir / "params").exists():
             like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
             pp, f = _load_predictor(run_dir, k, like), jax.jit(fit_predictor.shaping(net_p))
             scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
     predictors = sorted(run_dir.glob("predictor/phase_*/params"))
-    # Each (method, granularity) result is kept as soon as it is measured, keyed by the config and
-    # the artifacts that method depends on, so a re-run after a pre-emption (or after more
-    # residuals were trained) measures only what is new.
+    # Each (method, granularity) success rate is kept as soon as it is measured, keyed by the
+    # config and the artifacts that method depends on, so a re-run after a pre-emption (or after
+    # more residuals were trained) measures only what is new. The rates never depend on a
+    # predictor: the GRASP and INSERT terminal states are kept beside them and scored again by
+    # whatever predictors exist, so `make reproduce`'s second evaluate rolls out only the new
+    # (foresight) rows.
     from tqdm import tqdm
 
     from frx import manifest
+    from frx.sim import state_io
 
     conf = _conf(cfg, ["task", "camera", "eval.episodes", "eval.seeds", "residual.alpha"])
     prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
                                                    *(q for _, _, ins in methods.values() for q in ins)}}
-    partial = run_dir / "eval" / "partial.json"
+    partial, term_dir = run_dir / "eval" / "partial.json", run_dir / "eval" / "terminals"
     (run_dir / "eval" / manifest.NAME).unlink(missing_ok=True)  # not whole until re-written
     try:
         kept = json.loads(partial.read_text()) if partial.exists() else {}
@@ -736,24 +740,28 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     bar = tqdm(total=sum(len(g) for _, g, _ in methods.values()), desc="evaluate", unit="granularity")
     for name, (method, grans, inputs) in methods.items():
         scored = name != "base_e2e"
-        key = manifest.config_hash({"config": conf, "inputs": [prints[p] for p in inputs]
-                                    + ([prints[p] for p in predictors] if scored else [])})
+        key = manifest.config_hash({"config": conf, "inputs": [prints[p] for p in inputs], "v": 2})
         entry = kept.get(name) if isinstance(kept.get(name), dict) and kept[name].get("key") == key \
             else {"key": key, "results": {}}
         kept[name] = entry
+        term = lambda g, name=name, key=key: term_dir / f"{name}_{g}_{key[:12]}.npz"  # noqa: E731
 
-        def on_result(g, res, score, name=name, entry=entry):
-            entry["results"][g] = [res, score]
+        def on_result(g, res, final, name=name, entry=entry, scored=scored, term=term):
+            if scored and g in stage.SCORED_GRANULARITIES:  # before the rate: a kept rate has its states
+                state_io.save_arrays(term(g), stage.terminal_arrays(final))
+            entry["results"][g] = res
             partial.parent.mkdir(parents=True, exist_ok=True)
             manifest.write_text_atomic(partial, json.dumps(kept))
             bar.set_postfix_str(f"{name}/{g} {100 * res[0]:.1f}%")
             bar.update(1)
-        done = {g: tuple(v) for g, v in entry["results"].items() if g in grans}
+        done = {g: r for g, r in entry["results"].items() if g in grans
+                and not (scored and g in stage.SCORED_GRANULARITIES and not term(g).exists())}
         bar.update(len(done))
-        results[name], sc = stage.evaluate(task, rollout, method, banks, grans, episodes, seeds,
-                                           scorers if scored else None, done=done, on_result=on_result)
-        if sc:
-            scores[name] = sc
+        results[name] = stage.evaluate(task, rollout, method, banks, grans, episodes, seeds,
+                                       done=done, on_result=on_result)
+        if scored and scorers:
+            scores[name] = {g: stage.terminal_score(task, scorers[g], state_io.load(term(g)))
+                            for g in scorers if g in grans}
     bar.close()
     used = sorted(prints)
     typer.echo(stage.write(results, run_dir / "eval", episodes, seeds, scores))

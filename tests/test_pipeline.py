@@ -99,7 +99,7 @@ def test_backward(run_dir):
     assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("manifest.json")} == stamps
 
 
-def test_evaluate(run_dir):
+def test_evaluate(run_dir, tmp_path):
     r = _frx("evaluate", f"run_dir={run_dir}")
     m = json.loads((run_dir / "eval" / "metrics.json").read_text())
     assert set(m["success"]) == {"base_e2e", "base_chained", "residual", "foresight"}
@@ -116,6 +116,18 @@ def test_evaluate(run_dir):
     assert sum(len(v["results"]) for v in kept.values()) == 1 + 3 * 6
     _frx("evaluate", f"run_dir={run_dir}")
     assert json.loads((run_dir / "eval" / "metrics.json").read_text())["success"] == m["success"]
+    # Success rates do not depend on the predictors: with one predictor gone (as before backward
+    # made them), evaluate rolls nothing out again and only re-scores the kept terminal states.
+    assert len(list((run_dir / "eval" / "terminals").glob("*.npz"))) == 3 * 2
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    shutil.rmtree(copy / "predictor" / "phase_2")
+    before = (copy / "eval" / "partial.json").read_bytes()
+    _frx("evaluate", f"run_dir={copy}")
+    again = json.loads((copy / "eval" / "metrics.json").read_text())
+    assert (copy / "eval" / "partial.json").read_bytes() == before
+    assert again["success"] == m["success"]
+    assert all(set(v) == {"grasp"} for v in again["terminal_score"].values())
 
 
 def test_report(run_dir):

@@ -26,6 +26,8 @@ from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 GRANULARITIES = {"grasp": (GRASP, GRASP), "insert": (INSERT, INSERT), "rotate": (ROTATE, ROTATE),
                  "grasp_insert": (GRASP, INSERT), "insert_rotate": (INSERT, ROTATE),
                  "full": (GRASP, ROTATE)}
+# Paper Table III: predictor k scores the terminal states of phase k (GRASP, INSERT) by method.
+SCORED_GRANULARITIES = ("grasp", "insert")
 EVAL_SEED_OFFSET = 1_000_003  # evaluation keys never coincide with training seeds
 
 
@@ -123,35 +125,57 @@ def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int,
 
 
 def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granularities: list[str],
-             episodes: int, seeds: int, scorers: dict | None = None,
-             done: dict | None = None, on_result=None) -> tuple[dict, dict]:
-    """Success [mean, std, per-seed] per granularity, and for each granularity in `scorers`
-    (a function: terminal EnvState batch -> p per env) the mean score over its successes.
+             episodes: int, seeds: int, done: dict | None = None, on_result=None) -> dict:
+    """Success [mean, std, per-seed] per granularity.
 
     All S seeds run as one batch of E x S envs (`rollout` is built for that size): one device
     program per granularity instead of S, and wider batches use the GPU far better. `done`
-    holds granularities measured earlier ({name: (rates, score)}, skipped); `on_result(name,
-    rates, score)` is called after each one, so an interrupted evaluation loses at most one."""
-    out, scores, done = {}, {}, done or {}
+    holds granularities measured earlier ({name: rates}, skipped); `on_result(name, rates,
+    final)` gets each new one with its terminal env states, so an interrupted evaluation loses
+    at most one and the caller can keep the terminal states for scoring (`terminal_score`)."""
+    out, done = {}, done or {}
     for name in granularities:
         if name in done:
-            res, score = done[name]
-        else:
-            first, last = GRANULARITIES[name]
-            st = parallel.shard_envs(_starts(task, banks, first, last, episodes, seeds), episodes * seeds)
-            final = rollout(method, st, jax.random.PRNGKey(EVAL_SEED_OFFSET - 1 - first))
-            ok = np.asarray(final.success).reshape(seeds, episodes)
-            rates = [float(r) for r in ok.mean(axis=1)]
-            res, score = [float(np.mean(rates)), float(np.std(rates)), rates], None
-            if scorers and name in scorers and ok.any():
-                p = np.asarray(scorers[name](final)).reshape(seeds, episodes)
-                score = float(p[ok].mean())
-            if on_result:
-                on_result(name, res, score)
-        out[name] = res
-        if scorers and name in scorers:
-            scores[name] = score
-    return out, scores
+            out[name] = done[name]
+            continue
+        first, last = GRANULARITIES[name]
+        st = parallel.shard_envs(_starts(task, banks, first, last, episodes, seeds), episodes * seeds)
+        final = rollout(method, st, jax.random.PRNGKey(EVAL_SEED_OFFSET - 1 - first))
+        rates = [float(r) for r in np.asarray(final.success).reshape(seeds, episodes).mean(axis=1)]
+        out[name] = [float(np.mean(rates)), float(np.std(rates)), rates]
+        if on_result:
+            on_result(name, out[name], final)
+    return out
+
+
+def terminal_arrays(final) -> dict[str, np.ndarray]:
+    """A rollout's terminal states (all envs, so every file has one shape) for scoring later."""
+    from frx.sim import state_io
+
+    return state_io.to_arrays(final)
+
+
+@functools.cache
+def restorer(task: WrenchTask, n: int):
+    """jit(arrays) -> the n env states saved by `terminal_arrays` (one program per batch size)."""
+    from frx.sim import state_io
+
+    def restore(arrays):
+        template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
+        return jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(arrays, template)
+
+    return jax.jit(restore)
+
+
+def terminal_score(task: WrenchTask, scorer, arrays: dict[str, np.ndarray]) -> float | None:
+    """Mean predictor score over the successful terminal states (paper Table III), or None
+    where no episode succeeded. The success rates never depend on a predictor, so they are
+    measured once and the saved terminal states are scored again whenever predictors change."""
+    ok = np.asarray(arrays["success"], bool)
+    if not ok.any():
+        return None
+    states = restorer(task, ok.shape[0])({k: jp.asarray(v) for k, v in arrays.items()})
+    return float(np.asarray(scorer(states))[ok].mean())
 
 
 def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int,
