@@ -746,9 +746,9 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
         kept[name] = entry
         term = lambda g, name=name, key=key: term_dir / f"{name}_{g}_{key[:12]}.npz"  # noqa: E731
 
-        def on_result(g, res, final, name=name, entry=entry, scored=scored, term=term):
+        def on_result(g, res, terminal, name=name, entry=entry, scored=scored, term=term):
             if scored and g in stage.SCORED_GRANULARITIES:  # before the rate: a kept rate has its states
-                state_io.save_arrays(term(g), stage.terminal_arrays(final))
+                state_io.save_arrays(term(g), terminal)
             entry["results"][g] = res
             partial.parent.mkdir(parents=True, exist_ok=True)
             manifest.write_text_atomic(partial, json.dumps(kept))

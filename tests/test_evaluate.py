@@ -1,5 +1,8 @@
-"""Table III's terminal scores come from terminal states kept on disk: restoring them gives
-exactly the states the rollout ended in, so a score computed later equals one computed live."""
+"""Evaluation bookkeeping: one rollout per first phase measures every granularity it covers,
+and Table III's terminal scores come from terminal states kept on disk, which restore to
+exactly the states the rollout produced (a score computed later equals one computed live)."""
+
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jp
@@ -7,24 +10,60 @@ import numpy as np
 import pytest
 
 from frx.sim import state_io
+from frx.sim.wrench_task import GRASP, INSERT, ROTATE
 from frx.stages import evaluate as ev
 
 
+def test_one_rollout_per_first_phase_gives_every_granularity(monkeypatch):
+    # 4 episodes per seed, 1 seed; the furthest phase each env entered and the final success.
+    reached = {GRASP: [0, 1, 2, 2], INSERT: [1, 2, 2, 1], ROTATE: [2, 2, 2, 2]}
+    success = {GRASP: [0, 0, 0, 1], INSERT: [0, 1, 0, 0], ROTATE: [1, 1, 0, 1]}
+    calls = []
+    monkeypatch.setattr(ev, "_starts", lambda task, banks, first, last, e, s: (first, last))
+    monkeypatch.setattr(ev.parallel, "shard_envs", lambda x, n: x)
+    monkeypatch.setattr(ev, "terminal_arrays", lambda res, first, ok: {"first": first, "ok": ok})
+
+    def rollout(method, start, key):
+        first, last = start
+        calls.append((first, last))
+        final = SimpleNamespace(success=np.array(success[first], bool))
+        return ev.Outcome(final, np.array(reached[first]), {})
+
+    kept = []
+    out = ev.evaluate(None, rollout, None, {}, list(ev.GRANULARITIES), 4, 1,
+                      on_result=lambda g, r, t: kept.append((g, t)))
+    assert sorted(calls) == [(GRASP, ROTATE), (INSERT, ROTATE), (ROTATE, ROTATE)]
+    rate = {g: v[0] for g, v in out.items()}
+    assert rate == {"grasp": 0.75, "grasp_insert": 0.5, "full": 0.25, "insert": 0.5,
+                    "insert_rotate": 0.25, "rotate": 0.75}
+    assert list(out) == list(ev.GRANULARITIES)
+    # Single-phase granularities hand over their terminal states, marked by their own success.
+    terms = {g: t for g, t in kept if t is not None}
+    assert set(terms) == {"grasp", "insert", "rotate"}
+    assert terms["grasp"]["ok"].tolist() == [False, True, True, True]
+    # A granularity measured before is not rolled out again; a lone one runs only its phase.
+    calls.clear()
+    out2 = ev.evaluate(None, rollout, None, {}, ["grasp", "full"], 4, 1, done={"full": out["full"]})
+    assert calls == [(GRASP, GRASP)] and out2["full"] == out["full"]
+
+
 def test_kept_terminal_states_score_as_the_live_ones(task, tmp_path):
-    states = task.batched.reset(jax.random.split(jax.random.PRNGKey(7), 4))
-    states = states.replace(success=jp.array([True, False, True, True]))
+    ended = task.batched.reset(jax.random.split(jax.random.PRNGKey(7), 4))
+    left_at = task.batched.reset(jax.random.split(jax.random.PRNGKey(8), 4))
     images = ev.renderer(task)
 
     def scorer(s):  # depends on the pixels (forward kinematics) and on the raw state
-        img = images(s)
-        pixels = {v: x.astype(jp.float32) for v, x in img.items()}
+        pixels = {v: x.astype(jp.float32) for v, x in images(s).items()}
         return pixels["wrist"].mean((1, 2, 3)) + pixels["third"].std((1, 2, 3)) + s.data.qpos[:, 0]
 
-    live = np.asarray(scorer(states))
-    state_io.save_arrays(tmp_path / "t.npz", ev.terminal_arrays(states))
+    # Envs 1 and 3 went on to the next phase (their terminal state is where they left it).
+    res = ev.Outcome(ended, jp.array([0, 1, 0, 2]), state_io.fields(left_at))
+    ok = np.array([True, True, False, True])
+    state_io.save_arrays(tmp_path / "t.npz", ev.terminal_arrays(res, GRASP, ok))
     kept = state_io.load(tmp_path / "t.npz")
-    assert ev.terminal_score(task, scorer, kept) == pytest.approx(live[[0, 2, 3]].mean(), rel=1e-6)
-    # The score is a mean over successes only, and absent where nothing succeeded.
-    assert ev.terminal_score(task, scorer, kept) != pytest.approx(live.mean(), rel=1e-6)
+    live_end, live_left = np.asarray(scorer(ended)), np.asarray(scorer(left_at))
+    assert not np.allclose(live_end, live_left)
+    want = np.mean([live_end[0], live_left[1], live_left[3]])
+    assert ev.terminal_score(task, scorer, kept) == pytest.approx(want, rel=1e-6)
     kept["success"] = np.zeros(4, bool)
     assert ev.terminal_score(task, scorer, kept) is None

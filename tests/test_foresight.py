@@ -99,7 +99,8 @@ def test_label_rollouts_count_each_state_k_rep_times_with_a_padded_batch(tmp_pat
             ids = np.asarray(start["variant"])
             copy = np.array([(ids[:j] == ids[j]).sum() for j in range(ids.size)])
             ok = copy < ids % (k_rep + 1)
-            return SimpleNamespace(success=jp.asarray(ok), nan_resets=jp.zeros(ids.size, jp.int32))
+            return SimpleNamespace(final=SimpleNamespace(success=jp.asarray(ok),
+                                                         nan_resets=jp.zeros(ids.size, jp.int32)))
         return rollout
 
     terminals = {"variant": np.arange(n, dtype=np.int32)}

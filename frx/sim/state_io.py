@@ -21,12 +21,15 @@ from frx.sim.wrench_task import EnvState, WrenchTask, full_precision
 _DATA_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time", "qacc_warmstart")
 
 
-def to_arrays(state: EnvState) -> dict[str, np.ndarray]:
-    out = {f"data.{k}": np.asarray(getattr(state.data, k)) for k in _DATA_FIELDS}
-    for field in state.__dataclass_fields__:
-        if field != "data":
-            out[field] = np.asarray(getattr(state, field))
+def fields(state: EnvState) -> dict[str, jax.Array]:
+    """The stored fields of a (batched) state, as they are (jit-able)."""
+    out = {f"data.{k}": getattr(state.data, k) for k in _DATA_FIELDS}
+    out.update({f: getattr(state, f) for f in state.__dataclass_fields__ if f != "data"})
     return out
+
+
+def to_arrays(state: EnvState) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v) for k, v in fields(state).items()}
 
 
 def save_arrays(path: str | Path, arrays: dict[str, np.ndarray]) -> None:

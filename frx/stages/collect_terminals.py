@@ -40,7 +40,7 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     bar = tqdm(total=keep, desc=f"collect-terminals phase {phase + 1}", unit="state")
     for i in range(max_batches):
         k_start, k_roll = jax.random.split(jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i))
-        final = rollout(method, parallel.shard_envs(sample(bank, k_start), batch), k_roll)
+        final = rollout(method, parallel.shard_envs(sample(bank, k_start), batch), k_roll).final
         ok = np.asarray(final.success)
         attempts += ok.size
         successes += int(ok.sum())

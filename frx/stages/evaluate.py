@@ -21,6 +21,7 @@ from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.networks import ActorCritic
 from frx.rl.residual_env import base_obs, sample_starts
+from frx.sim import state_io
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 
 GRANULARITIES = {"grasp": (GRASP, GRASP), "insert": (INSERT, INSERT), "rotate": (ROTATE, ROTATE),
@@ -41,6 +42,14 @@ class Method(NamedTuple):
     residual_params: tuple
     trunk_params: tuple
     use_residual: jax.Array  # bool
+
+
+class Outcome(NamedTuple):
+    """What one batched rollout ends with."""
+
+    final: Any  # EnvState: every env's terminal state (done, or cut at the step limit)
+    reached: jax.Array  # [n] int32: the furthest phase each env entered
+    boundary: dict  # state_io fields where the first phase ended in success (else the start)
 
 
 class _Switched:
@@ -77,23 +86,31 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
         return jp.where(method.use_residual, action + alpha * res, action), chunk, tuple(new_carries)
 
     @jax.jit
-    def rollout(method: Method, start_state, key):
+    def rollout(method: Method, start_state, key) -> Outcome:
         carries = tuple(net.initial_carry(n) for _ in range(3))
         chunk = base_lib.initial_state(switched, n)
+        first = start_state.phase
 
         def cond(c):
             es, *_, t = c
             return jp.any(~es.done) & (t < max_steps)
 
         def body(c):
-            es, chunk, carries, prev, key, t = c
+            es, chunk, carries, prev, reached, boundary, key, t = c
             key, k = jax.random.split(key)
             action, chunk, carries = control(method, es, chunk, carries, prev, k)
             nxt = task.batched.step_batch(es, action)
-            return nxt, chunk, carries, es.phase, key, t + 1
+            # Where the first phase ended in success, the state is that phase's terminal state
+            # (what a rollout of the first phase alone would have ended in).
+            left = (es.phase == first) & (nxt.phase > es.phase)
+            keep = lambda new, old: jp.where(left.reshape((n,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
+            boundary = jax.tree.map(keep, state_io.fields(nxt), boundary)
+            return nxt, chunk, carries, es.phase, jp.maximum(reached, nxt.phase), boundary, key, t + 1
 
-        init = (start_state, chunk, carries, jp.full((n,), -1, jp.int32), key, 0)
-        return jax.lax.while_loop(cond, body, init)[0]  # the final (terminal) env states
+        init = (start_state, chunk, carries, jp.full((n,), -1, jp.int32), first,
+                state_io.fields(start_state), key, 0)
+        final, *_, reached, boundary, _, _ = jax.lax.while_loop(cond, body, init)
+        return Outcome(final, reached, boundary)
 
     return rollout
 
@@ -124,42 +141,64 @@ def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int,
     return st.replace(final_phase=jp.full((episodes * seeds,), last, jp.int32))
 
 
+def rollout_plan(granularities: list[str]) -> dict[int, int]:
+    """first phase -> the last phase one rollout from its oracle starts must run to.
+
+    A rollout from phase a's starts through phase b measures every granularity (a, c) with
+    c <= b on the same episodes: an env completed a..c iff it entered phase c + 1 (or succeeded,
+    c = b). The start states and the rollout key depend on `a` alone, so the rates are exactly
+    those of separate rollouts; `full` then also gives `grasp` and `grasp_insert`, and
+    `insert_rotate` gives `insert`: 3 rollouts per method instead of 6."""
+    plan: dict[int, int] = {}
+    for g in granularities:
+        first, last = GRANULARITIES[g]
+        plan[first] = max(plan.get(first, first), last)
+    return plan
+
+
 def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granularities: list[str],
              episodes: int, seeds: int, done: dict | None = None, on_result=None) -> dict:
     """Success [mean, std, per-seed] per granularity.
 
     All S seeds run as one batch of E x S envs (`rollout` is built for that size): one device
-    program per granularity instead of S, and wider batches use the GPU far better. `done`
-    holds granularities measured earlier ({name: rates}, skipped); `on_result(name, rates,
-    final)` gets each new one with its terminal env states, so an interrupted evaluation loses
-    at most one and the caller can keep the terminal states for scoring (`terminal_score`)."""
-    out, done = {}, done or {}
-    for name in granularities:
-        if name in done:
-            out[name] = done[name]
-            continue
-        first, last = GRANULARITIES[name]
+    program per rollout instead of S, and wider batches use the GPU far better. `done` holds
+    granularities measured earlier ({name: rates}, skipped); `on_result(name, rates, terminal)`
+    gets each new one, with (single-phase granularities) its terminal states as state_io arrays
+    whose "success" marks the successes, so an interrupted evaluation loses at most one rollout
+    and the caller can keep the terminal states for scoring (`terminal_score`)."""
+    done = done or {}
+    out = {g: done[g] for g in granularities if g in done}
+    for first, last in rollout_plan([g for g in granularities if g not in done]).items():
         st = parallel.shard_envs(_starts(task, banks, first, last, episodes, seeds), episodes * seeds)
-        final = rollout(method, st, jax.random.PRNGKey(EVAL_SEED_OFFSET - 1 - first))
-        rates = [float(r) for r in np.asarray(final.success).reshape(seeds, episodes).mean(axis=1)]
-        out[name] = [float(np.mean(rates)), float(np.std(rates)), rates]
-        if on_result:
-            on_result(name, out[name], final)
+        res = rollout(method, st, jax.random.PRNGKey(EVAL_SEED_OFFSET - 1 - first))
+        success, reached = np.asarray(res.final.success), np.asarray(res.reached)
+        for name in granularities:
+            a, b = GRANULARITIES[name]
+            if name in out or a != first:
+                continue
+            ok = success if b == last else reached > b
+            rates = [float(r) for r in ok.reshape(seeds, episodes).mean(axis=1)]
+            out[name] = [float(np.mean(rates)), float(np.std(rates)), rates]
+            if on_result:
+                on_result(name, out[name], terminal_arrays(res, first, ok) if a == b else None)
+    return {g: out[g] for g in granularities}
+
+
+def terminal_arrays(res: Outcome, first: int, ok: np.ndarray) -> dict[str, np.ndarray]:
+    """Every env's terminal state of phase `first` (all envs, so every file has one shape):
+    where it went on to the next phase, the state it left in; else where it ended. "success"
+    is `ok`, the episodes whose phase `first` succeeded."""
+    left = np.asarray(res.reached) > first
+    final = state_io.to_arrays(res.final)
+    out = {k: np.where(left.reshape((-1,) + (1,) * (v.ndim - 1)), np.asarray(res.boundary[k]), v)
+           for k, v in final.items()}
+    out["success"] = np.asarray(ok, bool)
     return out
-
-
-def terminal_arrays(final) -> dict[str, np.ndarray]:
-    """A rollout's terminal states (all envs, so every file has one shape) for scoring later."""
-    from frx.sim import state_io
-
-    return state_io.to_arrays(final)
 
 
 @functools.cache
 def restorer(task: WrenchTask, n: int):
     """jit(arrays) -> the n env states saved by `terminal_arrays` (one program per batch size)."""
-    from frx.sim import state_io
-
     def restore(arrays):
         template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
         return jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(arrays, template)

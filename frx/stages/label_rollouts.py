@@ -57,7 +57,7 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
         rows = {k: jp.asarray(v[rep]) for k, v in terminals.items()}
         key = jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i)
         k_start, k_roll = jax.random.split(key)
-        final = rollout(method, parallel.shard_envs(starts(rows, k_start), size), k_roll)
+        final = rollout(method, parallel.shard_envs(starts(rows, k_start), size), k_roll).final
         ok = np.asarray(final.success)[:per_batch * k_rep].reshape(per_batch, k_rep).sum(1)
         nan_resets += int(np.asarray(final.nan_resets)[:per_batch * k_rep].sum())
         m = min(per_batch, n - i)
