@@ -54,8 +54,10 @@ for s in "$@"; do
              --json "$DEV/res/bench_sizes.json" ;;
     bench-dense) step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
-    bench-policy) step bench-policy "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[2048]" bench.render_only=true \
-             bench.policy_batch=2048 --json "$DEV/res/bench_policy.json" ;;
+    # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, one program pair each.
+    bench-policy) for pb in ${POLICY_BATCHES:-2048}; do
+             step "bench-policy-$pb" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[$pb]" bench.render_only=true \
+               bench.policy_batch="$pb" --json "$DEV/res/bench_policy_$pb.json" || break; done ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;
     # resw: train the residual of the base's weakest phase (lowest oracle-start success in the
