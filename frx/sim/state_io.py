@@ -7,6 +7,7 @@ a few hundred bytes per env instead of a full mjx.Data.
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 from pathlib import Path
@@ -53,17 +54,17 @@ def load(path: str | Path) -> dict[str, np.ndarray]:
 
 def restore(task: WrenchTask, arrays: dict[str, np.ndarray]) -> EnvState:
     """Rebuild a batched EnvState from saved arrays (leading axis = env)."""
-    n = arrays["variant"].shape[0]
-    template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
-    data = template.data.replace(**{k: jp.asarray(arrays[f"data.{k}"]) for k in _DATA_FIELDS})
-    fields = {f: jp.asarray(arrays[f]) for f in template.__dataclass_fields__ if f != "data"}
-    state = template.replace(data=data, **fields)
-    return state.replace(data=_forward(task, state))
+    return _restorer(task, arrays["variant"].shape[0])({k: jp.asarray(v) for k, v in arrays.items()})
 
 
-def _forward(task: WrenchTask, state: EnvState) -> mjx.Data:
-    fwd = jax.jit(jax.vmap(full_precision(lambda s: mjx.forward(task.model_of(s), s.data))))
-    return fwd(state)
+@functools.cache
+def _restorer(task: WrenchTask, n: int):
+    """One compiled restore per (task, batch size), shared by every caller in a process."""
+    def restore_batch(arrays):
+        template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
+        return jax.vmap(lambda r, t: from_arrays(task, r, t))(arrays, template)
+
+    return jax.jit(restore_batch)
 
 
 def from_arrays(task: WrenchTask, arrays: dict[str, jax.Array], template: EnvState) -> EnvState:

@@ -146,9 +146,10 @@ def rollout_plan(granularities: list[str]) -> dict[int, int]:
 
     A rollout from phase a's starts through phase b measures every granularity (a, c) with
     c <= b on the same episodes: an env completed a..c iff it entered phase c + 1 (or succeeded,
-    c = b). The start states and the rollout key depend on `a` alone, so the rates are exactly
-    those of separate rollouts; `full` then also gives `grasp` and `grasp_insert`, and
-    `insert_rotate` gives `insert`: 3 rollouts per method instead of 6."""
+    c = b). The start states and the rollout key depend on `a` alone and no env's trajectory
+    depends on the others', so the rates are those separate rollouts would give; `full` then
+    also gives `grasp` and `grasp_insert`, and `insert_rotate` gives `insert`: 3 rollouts per
+    method instead of 6."""
     plan: dict[int, int] = {}
     for g in granularities:
         first, last = GRANULARITIES[g]
@@ -196,16 +197,6 @@ def terminal_arrays(res: Outcome, first: int, ok: np.ndarray) -> dict[str, np.nd
     return out
 
 
-@functools.cache
-def restorer(task: WrenchTask, n: int):
-    """jit(arrays) -> the n env states saved by `terminal_arrays` (one program per batch size)."""
-    def restore(arrays):
-        template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
-        return jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(arrays, template)
-
-    return jax.jit(restore)
-
-
 def terminal_score(task: WrenchTask, scorer, arrays: dict[str, np.ndarray]) -> float | None:
     """Mean predictor score over the successful terminal states (paper Table III), or None
     where no episode succeeded. The success rates never depend on a predictor, so they are
@@ -213,8 +204,7 @@ def terminal_score(task: WrenchTask, scorer, arrays: dict[str, np.ndarray]) -> f
     ok = np.asarray(arrays["success"], bool)
     if not ok.any():
         return None
-    states = restorer(task, ok.shape[0])({k: jp.asarray(v) for k, v in arrays.items()})
-    return float(np.asarray(scorer(states))[ok].mean())
+    return float(np.asarray(scorer(state_io.restore(task, arrays)))[ok].mean())
 
 
 def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int,
