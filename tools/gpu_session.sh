@@ -16,6 +16,13 @@ SCALE=${SCALE:-paper}
 DEADLINE=${DEADLINE:-570}
 START=$(date +%s)
 mkdir -p "$OUT" "$DEV" "$RUN" "$DEV/res"
+# A machine taken back mid-session loses the run dir: every pack also sends home state.tar.gz (the
+# run dir less the demo dataset, PPO checkpoints and kept eval terminals, with the .done marks).
+# Carried back as .device/seed/state.tar.gz, it seeds a fresh machine's run dir, so the finished
+# stages (demos' start banks, bases, residual params) need not run again.
+if [ -f "$DEV/seed/state.tar.gz" ] && [ ! -f "$RUN/.done-demos" ]; then
+  tar -xzf "$DEV/seed/state.tar.gz" -C "$DEV" && echo "== seeded run dir from .device/seed/state.tar.gz"
+fi
 if [ ! -f "$DEV/site/.ok" ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$DEV/site" \
     wheelhouse/*.whl wheelhouse/*.tar.gz > "$DEV/res/pip.log" 2>&1 || { cat "$DEV/res/pip.log"; exit 1; }
@@ -27,8 +34,12 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$DEV/res/gpu.t
 echo "${FRX_COMMIT:-unknown}" > "$DEV/res/commit.txt"
 frx() { python3 -m frx.cli "$@" 2>&1 | grep -v -i warp; }
 # Everything small a stage writes (metrics, curves, tables, plots), not checkpoints or banks.
-pack() { (cd "$DEV" && find res run \( -name '*.json' -o -name '*.csv' -o -name '*.md' -o -name '*.png' \
-  -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -); }
+pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
+  (cd "$DEV" && find res run \( -name '*.json' -o -name '*.csv' -o -name '*.md' -o -name '*.png' \
+  -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -)
+  (cd "$DEV" && tar -czf "$OUT/state.tar.gz" --exclude=demos.npz --exclude=ckpt --exclude=terminals run)
+  # $OUT files come back only up to 16 MiB each.
+  [ "$(stat -c %s "$OUT/state.tar.gz")" -lt 16000000 ] || rm -f "$OUT/state.tar.gz"; }
 step() {
   local name=$1; shift
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
