@@ -27,6 +27,7 @@ bench:           # `frx bench` / `make bench`; batch sizes and steps come from t
   bounds_batch: 0     # > 0: also time physics with solver work / contacts removed at this batch
   scaling_per_device: 0  # > 0: weak scaling over 1, 2, 4, ... devices with this many envs each
   policy_batch: 0   # > 0: also time the residual env (cameras + base policy) at this batch
+  policy_groups: 1  # ... as this many phase runs of policy_batch envs stepped together
 
 video:
   episodes: 2

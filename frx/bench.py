@@ -54,12 +54,14 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: lis
             "devices": len(devices) if devices is not None else 1}
 
 
-def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int) -> dict:
+def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1) -> dict:
     """Control steps/s of the residual env with a zero residual: both cameras every step, the
     base policy re-planning its H-step chunks (flow sampling), the frozen wrist features, and
-    finished episodes restarting from a bank. Untrained base params: the cost is the same."""
+    finished episodes restarting from a bank. Untrained base params: the cost is the same.
+    `groups` > 1: that many phase runs of `batch` envs stepped as one batch (how
+    train-residual trains several phases at once); steps/s counts all groups x batch envs."""
     from frx.policies.encoder import wrist_trunk_params
-    from frx.rl.residual_env import ResidualContext, make_env
+    from frx.rl.residual_env import ResidualContext, make_env, stack_contexts
     from frx.sim import state_io
 
     key = jax.random.PRNGKey(0)
@@ -69,21 +71,22 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int) -> dic
     obs = {"third": imgs["third"][:1], "wrist": imgs["wrist"][:1],
            "proprio": jax.vmap(task.proprio)(starts)[:1]}
     params = jax.jit(policy.init)(key, obs)
-    ctx = ResidualContext(params, wrist_trunk_params(params), bank, jp.asarray(0, jp.int32))
-    env = make_env(task, policy, batch, alpha=0.1)
-    zero = jp.zeros((batch, 7))
+    ctx = stack_contexts([ResidualContext(params, wrist_trunk_params(params), bank,
+                                          jp.asarray(g % 3, jp.int32)) for g in range(groups)])
+    env = make_env(task, policy, batch, alpha=0.1, groups=groups)
+    zero = jp.zeros((groups, batch, 7))
 
     @jax.jit
     def run(state, key):
         def body(carry, k):
             s, acc = carry
-            s, o, r, _, *_ = env.step(s, zero, k)
+            s, o, r, _, *_ = env.step(s, zero, jax.random.split(k, groups))
             return (s, acc + r.sum() + o["wrist_feat"].sum()), None
 
         (state, acc), _ = jax.lax.scan(body, (state, jp.zeros(())), jax.random.split(key, steps))
         return state, acc
 
-    state, _ = jax.jit(env.reset)(key, ctx)
+    state, _ = jax.jit(env.reset)(jax.random.split(key, groups), ctx)
     t0 = time.perf_counter()
     compiled = run.lower(state, key).compile()
     compile_s = time.perf_counter() - t0
@@ -92,8 +95,8 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int) -> dic
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(state, jax.random.PRNGKey(1))[1])
     dt = time.perf_counter() - t0
-    return {"batch": batch, "steps": steps, "compile_s": compile_s, "seconds": dt,
-            "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0])}
+    return {"batch": batch, "groups": groups, "steps": steps, "compile_s": compile_s, "seconds": dt,
+            "steps_per_s": groups * batch * steps / dt, "device": str(jax.devices()[0])}
 
 
 def scaling(task: WrenchTask, per_device: int, steps: int, render: bool) -> list[dict]:

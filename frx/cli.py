@@ -183,10 +183,11 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         from frx.stages.train_base import make_policy
 
         r = measure_policy_loop(task, make_policy(_flow(cfg)), int(cfg.bench.policy_batch),
-                                int(cfg.bench.steps))
+                                int(cfg.bench.steps), int(cfg.bench.get("policy_groups", 1)))
         result["policy_loop"] = r
-        typer.echo(f"with the base policy in the loop (residual env, zero residual), {r['batch']} envs: "
-                   f"{r['steps_per_s']:.0f} steps/s (compile {r['compile_s']:.1f} s)")
+        typer.echo(f"with the base policy in the loop (residual env, zero residual), {r['groups']} "
+                   f"group(s) x {r['batch']} envs: {r['steps_per_s']:.0f} steps/s "
+                   f"(compile {r['compile_s']:.1f} s)")
     if cfg.bench.get("scaling_per_device"):
         from frx.bench import scaling
 
@@ -277,23 +278,26 @@ def _net_sizes(cfg) -> dict:
 
 @app.command("train-residual", context_settings=_EXTRA)
 def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
-                   phase: int = typer.Option(None, "--phase", help="1..3 (same as phase=)"),
+                   phase: str = typer.Option(None, "--phase", help="1..3 (same as phase=), or several "
+                                             "as 1,2,3: trained together in one program"),
                    force: bool = FORCE) -> None:
-    """PPO on a residual over the frozen base of one phase (reward=constant or foresight)."""
+    """PPO on a residual over the frozen base of one phase (reward=constant or foresight).
+    Several phases train as independent runs in one program (one simulator batch for all)."""
     import time
 
     t0 = time.time()
-    args = list(ctx.args) + ([f"phase={phase}"] if phase is not None else [])
-    cfg = _setup(config, args, debug)
+    try:
+        phases = [int(p) for p in phase.split(",")] if phase is not None else [None]
+    except ValueError:
+        _fail(f"--phase takes 1..3 or a comma list such as 1,2,3, not {phase!r}")
+    if len(set(phases)) != len(phases):
+        _fail(f"--phase {phase} names a phase twice")
+    cfgs = [_setup(config, list(ctx.args) + ([f"phase={p}"] if p is not None else []), debug) for p in phases]
     from frx.sim import state_io
     from frx.stages import train_residual as stage
 
-    run_dir, k = Path(cfg.run_dir), int(cfg.phase) - 1
-    if cfg.reward == "foresight" and k == 2:
-        _fail("ROTATE is the last phase: it has no next phase to foresee, so its foresight residual "
-              "is the constant-reward one (`reward=constant --phase 3`)")
-    base_dir = run_dir / "base" / f"phase_{k + 1}"
-    _need(base_dir / "params", "train-base", run_dir)
+    cfg = cfgs[0]
+    run_dir = Path(cfg.run_dir)
     import jax
 
     from frx.stages import fit_predictor
@@ -302,34 +306,44 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     # every residual run compiles the same program.
     net_p = _predictor(cfg)
     like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-    shaping, shaping_params = fit_predictor.shaping(net_p), jax.tree.map(
-        lambda x: jax.numpy.zeros(x.shape, x.dtype), like)
+    shaping = fit_predictor.shaping(net_p)
     foresight = cfg.reward == "foresight"
-    if foresight:
-        shaping_params = _load_predictor(run_dir, k + 1, like)
-    bank_path = run_dir / "demos" / f"start_{('grasp', 'insert', 'rotate')[k]}.npz"
-    _need(bank_path, "collect-demos", run_dir)
-    bank = state_io.load(bank_path)
-    r = cfg.residual
-    out = run_dir / "residual" / str(cfg.reward) / f"phase_{k + 1}"
     keys = ["task", "camera", "base", "residual", "ppo", "reward", "phase", "seed", "foresight.token",
             "foresight.heads"]
-    inputs = [base_dir / "params", bank_path] + ([_predictor_dir(run_dir, k + 1) / "params"]
-                                                 if foresight else [])
-    if _fresh(cfg, "train-residual", out, keys, inputs, force):
-        return
-    if force:  # redo means from iteration 0, not a resume from a finished checkpoint
-        import shutil
+    pending = []  # (cfg, output dir, inputs, PhaseRun) of the phases not up to date
+    for c in cfgs:
+        k = int(c.phase) - 1
+        if foresight and k == 2:
+            _fail("ROTATE is the last phase: it has no next phase to foresee, so its foresight residual "
+                  "is the constant-reward one (`reward=constant --phase 3`)")
+        base_dir = run_dir / "base" / f"phase_{k + 1}"
+        _need(base_dir / "params", "train-base", run_dir)
+        bank_path = run_dir / "demos" / f"start_{('grasp', 'insert', 'rotate')[k]}.npz"
+        _need(bank_path, "collect-demos", run_dir)
+        out = run_dir / "residual" / str(c.reward) / f"phase_{k + 1}"
+        inputs = [base_dir / "params", bank_path] + ([_predictor_dir(run_dir, k + 1) / "params"]
+                                                     if foresight else [])
+        if _fresh(c, "train-residual", out, keys, inputs, force):
+            continue
+        if force:  # redo means from iteration 0, not a resume from a finished checkpoint
+            import shutil
 
-        shutil.rmtree(out / "ckpt", ignore_errors=True)
-    m = stage.run(make_task(cfg), base_dir, bank, k, out, _flow(cfg), _ppo(cfg), int(r.warmup_iters),
-                  int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size),
-                  checkpoint_every=int(r.checkpoint_every), shaping=shaping, shaping_params=shaping_params,
-                  use_shaping=foresight)
-    typer.echo(f"train-residual phase {k + 1} -> {out}: {m['samples']} samples, "
-               f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
-    _done(cfg, "train-residual", out, keys, inputs, {"final_success": m["final_success"],
-                                                      "nan_resets": m["nan_resets"]}, t0)
+            shutil.rmtree(out / "ckpt", ignore_errors=True)
+        shaping_params = (_load_predictor(run_dir, k + 1, like) if foresight else
+                          jax.tree.map(lambda x: jax.numpy.zeros(x.shape, x.dtype), like))
+        pending.append((c, out, inputs, stage.PhaseRun(k, base_dir, state_io.load(bank_path), out,
+                                                       shaping_params, foresight)))
+    if not pending:
+        return
+    r = cfg.residual
+    ms = stage.run(make_task(cfg), [p[3] for p in pending], _flow(cfg), _ppo(cfg), int(r.warmup_iters),
+                   int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size),
+                   shaping=shaping, checkpoint_every=int(r.checkpoint_every))
+    for (c, out, inputs, job), m in zip(pending, ms, strict=True):
+        typer.echo(f"train-residual phase {job.phase + 1} -> {out}: {m['samples']} samples, "
+                   f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
+        _done(c, "train-residual", out, keys, inputs, {"final_success": m["final_success"],
+                                                        "nan_resets": m["nan_resets"]}, t0)
 
 
 def _predictor(cfg):
@@ -563,7 +577,7 @@ def reproduce_plan(n_phases: int = 3) -> list[list[str]]:
     eval/partial.json so the second pass only adds the foresight rows), backward foresight
     induction, the full evaluation and the report."""
     return [["collect-demos"], ["train-base"],
-            *(["train-residual", "--phase", str(k), "reward=constant"] for k in range(1, n_phases + 1)),
+            ["train-residual", "--phase", ",".join(map(str, range(1, n_phases + 1))), "reward=constant"],
             ["evaluate"], *backward_plan(n_phases)[3:], ["evaluate"], ["report"]]
 
 

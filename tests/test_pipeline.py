@@ -66,18 +66,34 @@ def test_train_base(run_dir):
         assert (run_dir / "base" / name / "params").is_dir()
 
 
-@pytest.mark.parametrize("phase", [1, 2, 3])
-def test_train_residual(run_dir, phase):
-    _frx("train-residual", "--phase", str(phase), "reward=constant", f"run_dir={run_dir}")
-    out = run_dir / "residual" / "constant" / f"phase_{phase}"
-    rows = (out / "curve.csv").read_text().splitlines()
-    assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
-    assert (out / "params").is_dir()
-    if phase == 3:  # --force trains again from iteration 0 (not a resume of the finished ckpt)
-        _frx("train-residual", "--phase", "3", "reward=constant", f"run_dir={run_dir}", "--force")
-        m = json.loads((out / "metrics.json").read_text())
-        assert m["resumed_at_iteration"] is None
-        assert len((out / "curve.csv").read_text().splitlines()) == 1 + 2
+def test_train_residual(run_dir):
+    # All three phases in one program, as `frx reproduce` trains them.
+    _frx("train-residual", "--phase", "1,2,3", "reward=constant", f"run_dir={run_dir}")
+    for phase in (1, 2, 3):
+        out = run_dir / "residual" / "constant" / f"phase_{phase}"
+        rows = (out / "curve.csv").read_text().splitlines()
+        assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
+        assert (out / "params").is_dir() and (out / "manifest.json").exists()
+        assert json.loads((out / "metrics.json").read_text())["trained_with_phases"] == [1, 2, 3]
+    out = run_dir / "residual" / "constant" / "phase_3"
+    grouped, grouped_curve = _leaves(out / "params"), (out / "curve.csv").read_text().splitlines()
+    # --force trains again from iteration 0 (not a resume of the finished ckpt), here alone: a
+    # phase trained alone computes what it computed beside the other two.
+    _frx("train-residual", "--phase", "3", "reward=constant", f"run_dir={run_dir}", "--force")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["resumed_at_iteration"] is None and m["trained_with_phases"] == [3]
+    alone = (out / "curve.csv").read_text().splitlines()
+    assert len(alone) == 1 + 2
+    for a, b in zip(grouped_curve[1:], alone[1:], strict=True):  # success rate, episodes, value loss
+        np.testing.assert_allclose([float(x) for x in a.split(",")[2:5]],
+                                   [float(x) for x in b.split(",")[2:5]], rtol=1e-4, atol=1e-5)
+    moved = 0.0
+    for (k, x), (_, y) in zip(grouped, _leaves(out / "params"), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5, err_msg=str(k))
+    for (_, x), (_, y) in zip(grouped, _leaves(run_dir / "residual" / "constant" / "phase_2" / "params"),
+                              strict=True):
+        moved = max(moved, float(np.abs(np.asarray(x) - np.asarray(y)).max()))
+    assert moved > 1e-4  # phases 2 and 3 trained to different parameters: the check can fail
 
 
 def test_backward(run_dir):

@@ -135,3 +135,31 @@ def test_zero_initialised_residual_leaves_base_action_unchanged():
     # The executed action of the residual env, a = base + alpha * residual, at the policy mean.
     np.testing.assert_array_equal(np.asarray(base + 0.1 * mean), np.asarray(base))
     assert np.abs(np.asarray(value)).max() > 0  # the critic is not zeroed, only the actor's output
+
+
+def test_grouped_update_equals_independent_runs():
+    """G runs in one program (what trains the three phases' residuals at once) compute, group by
+    group, what G separate runs from the same keys compute: own optimiser, minibatches, losses."""
+    cfg = ppo.PPOConfig(num_envs=8, rollout_len=8, epochs=2, minibatches=2, lr=1e-3)
+    env, net = _reach_env(cfg.num_envs), _small_net()
+    grouped_env = ppo.Env(jax.vmap(env.reset, in_axes=(0, None)), jax.vmap(env.step))
+    keys = jp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(7)])
+    ts_g = ppo.init(keys, grouped_env, net, cfg, groups=2)
+    update_g, tx = ppo.make_update(grouped_env, net, cfg, groups=2)
+    opt_g = jax.vmap(tx.init)(ts_g.params)
+    update, _ = ppo.make_update(env, net, cfg)
+    singles = [ppo.init(k, env, net, cfg) for k in keys]
+    opts = [tx.init(ts.params) for ts in singles]
+    for critic_only in (True, False, False):
+        ts_g, opt_g, m_g = update_g(ts_g, opt_g, critic_only)
+        out = [update(ts, opt, critic_only) for ts, opt in zip(singles, opts, strict=True)]
+        singles, opts = [o[0] for o in out], [o[1] for o in out]
+        for g, (_, _, m) in enumerate(out):
+            np.testing.assert_allclose(float(m_g["mean_return"][g]), float(m["mean_return"]), rtol=1e-5)
+    assert m_g["mean_return"].shape == (2,)
+    for g, ts in enumerate(singles):
+        for a, b in zip(jax.tree.leaves(ts.params), jax.tree.leaves(ts_g.params), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[g], atol=1e-5)
+    # The two groups really are different runs (different keys -> different parameters).
+    diff = max(float(np.abs(np.asarray(a[0]) - np.asarray(a[1])).max()) for a in jax.tree.leaves(ts_g.params))
+    assert diff > 1e-3

@@ -65,10 +65,12 @@ for s in "$@"; do
              --json "$DEV/res/bench_sizes.json" ;;
     bench-dense) step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
-    # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, one program pair each.
-    bench-policy) for pb in ${POLICY_BATCHES:-2048}; do
-             step "bench-policy-$pb" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[$pb]" bench.render_only=true \
-               bench.policy_batch="$pb" --json "$DEV/res/bench_policy_$pb.json" || break; done ;;
+        # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)
+    # the group counts (phase runs stepped as one batch), one program pair each.
+    bench-policy) for pb in ${POLICY_BATCHES:-2048}; do for pg in ${POLICY_GROUPS:-1}; do
+             step "bench-policy-$pb-g$pg" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[$pb]" \
+               bench.render_only=true bench.policy_batch="$pb" bench.policy_groups="$pg" \
+               --json "$DEV/res/bench_policy_${pb}_g$pg.json" || break 2; done; done ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;
     # resw: train the residual of the base's weakest phase (lowest oracle-start success in the

@@ -36,14 +36,16 @@ def initial_state(policy: BasePolicy, batch: int) -> ChunkState:
 
 
 def act(policy: BasePolicy, params: Any, obs: Any, phase: jax.Array, state: ChunkState,
-        key: jax.Array) -> tuple[jax.Array, ChunkState]:
+        key: jax.Array, sample=None) -> tuple[jax.Array, ChunkState]:
     """One action per env; envs whose chunk ran out or whose phase changed get a fresh chunk.
 
-    Sampling runs for the whole batch only when at least one env needs it."""
+    Sampling runs for the whole batch only when at least one env needs it. `sample` (default
+    `policy.sample_chunk`) may be a vmapped sampler over leading group axes ([G, B] envs with
+    per-group params and keys): the bookkeeping is elementwise over any leading axes."""
+    sample = sample or policy.sample_chunk
     need = (state.index >= policy.horizon) | (phase != state.phase)
-    chunk = jax.lax.cond(jp.any(need), lambda: policy.sample_chunk(params, obs, key),
-                         lambda: state.chunk)
-    chunk = jp.where(need[:, None, None], chunk, state.chunk)
+    chunk = jax.lax.cond(jp.any(need), lambda: sample(params, obs, key), lambda: state.chunk)
+    chunk = jp.where(need[..., None, None], chunk, state.chunk)
     index = jp.where(need, 0, state.index)
-    action = jp.take_along_axis(chunk, index[:, None, None], axis=1)[:, 0]
+    action = jp.take_along_axis(chunk, index[..., None, None], axis=-2)[..., 0, :]
     return action, ChunkState(chunk, index + 1, phase)

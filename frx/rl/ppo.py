@@ -103,66 +103,114 @@ def _strong(tree):
     return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jp.asarray(x).dtype), tree)
 
 
+def _expand(tree):
+    return jax.tree.map(lambda x: x[None], tree)
+
+
+def _squeeze(tree):
+    return jax.tree.map(lambda x: x[0], tree)
+
+
+@functools.cache
+def _one_group(env: Env) -> Env:
+    """An ungrouped env as a grouped one with G = 1 (a leading axis of 1 on everything it takes
+    and gives), so ungrouped and grouped PPO are one code path."""
+    def reset(keys, ctx):
+        return _expand(env.reset(keys[0], ctx))
+
+    def step(state, action, keys):
+        return _expand(env.step(_squeeze(state), action[0], keys[0]))
+
+    return Env(reset, step)
+
+
 @functools.cache
 def _jit_reset(env: Env):
     return jax.jit(env.reset)
 
 
-def shard(ts: TrainState, num_envs: int, devices: list | None = None) -> TrainState:
+def _split(keys: jax.Array, n: int) -> list[jax.Array]:
+    """`jax.random.split(key, n)` for each group's key: n arrays of [G, ...]."""
+    return list(jp.moveaxis(jax.vmap(lambda k: jax.random.split(k, n))(keys), 1, 0))
+
+
+def shard(ts: TrainState, num_envs: int, devices: list | None = None, axis: int = 0) -> TrainState:
     """Envs (state, observations, LSTM carries) split over the devices, parameters replicated:
     the jitted update then runs data-parallel, its batch-mean losses (and so the gradients)
-    reduced across devices by XLA."""
+    reduced across devices by XLA. `axis` is the env axis: 1 for a grouped state ([G, B, ...])."""
     from frx import parallel
 
-    envs = lambda x: parallel.shard_envs(x, num_envs, devices=devices)  # noqa: E731
+    envs = lambda x: parallel.shard_envs(x, num_envs, axis=axis, devices=devices)  # noqa: E731
     return ts._replace(params=parallel.replicate(ts.params, devices), env_state=envs(ts.env_state),
                        obs=envs(ts.obs), carry=envs(ts.carry), start=envs(ts.start),
                        key=parallel.replicate(ts.key, devices), ep_return=envs(ts.ep_return))
 
 
-def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = None) -> TrainState:
-    k_env, k_net, k_next = jax.random.split(key, 3)
+def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = None,
+         groups: int | None = None) -> TrainState:
+    """A fresh training state. Grouped (`groups` = G): `key` is [G, 2], one per group, `env` is a
+    grouped env and every leaf of the state gets a leading group axis; group g starts exactly
+    as an ungrouped run from key[g] would."""
+    if groups is None:
+        return _squeeze(init(key[None], _one_group(env), net, cfg, ctx, groups=1))
+    k_env, k_net, k_next = _split(key, 3)
     env_state, obs = _jit_reset(env)(k_env, ctx)
-    carry = net.initial_carry(cfg.num_envs)
-    start = jp.ones((cfg.num_envs,), bool)
-    params = net.init(k_net, carry, jax.tree.map(lambda x: x[None], obs), start[None])
-    return _strong(TrainState(params, env_state, obs, carry, start, k_next, jp.zeros(cfg.num_envs)))
+    carry = jax.tree.map(lambda x: jp.broadcast_to(x, (groups,) + x.shape), net.initial_carry(cfg.num_envs))
+    start = jp.ones((groups, cfg.num_envs), bool)
+    params = jax.vmap(lambda k, c, o, s: net.init(k, c, jax.tree.map(lambda x: x[None], o), s[None]))(
+        k_net, carry, obs, start)
+    return _strong(TrainState(params, env_state, obs, carry, start, k_next,
+                              jp.zeros((groups, cfg.num_envs))))
 
 
-def make_update(env: Env, net: ActorCritic, cfg: PPOConfig):
+def make_update(env: Env, net: ActorCritic, cfg: PPOConfig, groups: int | None = None):
     """One PPO iteration: rollout, GAE, epochs x minibatches, as one jitted program.
 
     `update(ts, opt_state, critic_only)`: in the critic-only warm-up the env executes the base
     action only (residual = 0), only the value loss is used and the actor is not updated. The
     flag is traced, so warm-up and joint training share one compiled program.
-    Returns (update, optimizer); the caller owns the optimizer state (`optimizer.init`)."""
+
+    Grouped (`groups` = G): G independent PPO runs (own parameters, optimiser state, keys and
+    losses) in one program. The env is grouped: `reset(keys [G], ctx)`, `step(state, action
+    [G, B, A], keys [G])` with observations, rewards and dones [G, B], so it can step all G x B
+    envs as one batch (the point: one big simulator batch instead of G small ones). Group g
+    computes what an ungrouped run from the same key computes. Metrics are [G].
+    Returns (update, optimizer); the caller owns the optimizer state (`optimizer.init`, vmapped
+    over groups when grouped)."""
     tx = make_optimizer(cfg)
+    if groups is None:
+        grouped = _grouped_update(_one_group(env), net, cfg, tx)
+
+        def update(ts, opt_state, critic_only):
+            ts, opt_state, metrics = grouped(_expand(ts), _expand(opt_state), critic_only)
+            return _squeeze(ts), _squeeze(opt_state), _squeeze(metrics)
+
+        return jax.jit(update), tx
+    return jax.jit(_grouped_update(env, net, cfg, tx)), tx
+
+
+def _grouped_update(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.GradientTransformation):
+    apply = jax.vmap(lambda p, c, o, s: net.apply(p, c, jax.tree.map(lambda x: x[None], o), s[None]))
 
     def policy_step(critic_only, ts: TrainState, _):
-        key, k_act, k_env = jax.random.split(ts.key, 3)
-        mean, log_std, value, carry = net.apply(
-            ts.params, ts.carry, jax.tree.map(lambda x: x[None], ts.obs), ts.start[None])
-        mean, log_std, value = mean[0], log_std[0], value[0]
-        action = mean + jp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+        key, k_act, k_env = _split(ts.key, 3)
+        mean, log_std, value, carry = apply(ts.params, ts.carry, ts.obs, ts.start)
+        mean, log_std, value = mean[:, 0], log_std[:, 0], value[:, 0]
+        noise = jax.vmap(lambda k, m: jax.random.normal(k, m.shape))(k_act, mean)
+        action = mean + jp.exp(log_std) * noise
         action = jp.where(critic_only, jp.zeros_like(action), action)
         logp = gaussian_logp(action, mean, log_std)
         env_state, obs, reward, done, *counts = env.step(ts.env_state, action, k_env)
         ep_ret = ts.ep_return + reward
         tr = Transition(ts.obs, ts.start, action, logp, value, reward, done)
-        stats = (done, jp.where(done, ep_ret, 0.0), {k: jp.sum(v) for k, v in (counts or [{}])[0].items()})
+        stats = (done, jp.where(done, ep_ret, 0.0),
+                 {k: jp.sum(v, axis=1) for k, v in (counts or [{}])[0].items()})
         ts = ts._replace(env_state=env_state, obs=obs, carry=carry, start=done, key=key,
                          ep_return=jp.where(done, 0.0, ep_ret))
         return ts, (tr, stats)
 
-    def update(ts: TrainState, opt_state, critic_only) -> tuple[TrainState, Any, dict]:
-        critic_only = jp.asarray(critic_only)
-        ts_in, carry0 = ts, ts.carry
-        ts, (traj, (dones, returns, counts)) = jax.lax.scan(
-            lambda t, x: policy_step(critic_only, t, x), ts, None, length=cfg.rollout_len)
-        _, _, last_value, _ = net.apply(ts.params, ts.carry, jax.tree.map(lambda x: x[None], ts.obs),
-                                        ts.start[None])
-        adv, ret = gae(traj.reward, traj.value, traj.done, last_value[0], cfg.gamma, cfg.lam)
-
+    def learn(params, opt_state, traj: Transition, adv, ret, carry0, key, critic_only):
+        """Epochs x minibatches of one group ([T, B] rollouts)."""
         def epoch(carry, key):
             params, opt_state = carry
             perm = jax.random.permutation(key, cfg.num_envs).reshape(cfg.minibatches, -1)
@@ -180,19 +228,32 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig):
             (params, opt_state), info = jax.lax.scan(minibatch, (params, opt_state), perm)
             return (params, opt_state), info
 
-        key, k_ep = jax.random.split(ts.key)
-        (params, opt_state), info = jax.lax.scan(epoch, (ts.params, opt_state),
+        key, k_ep = jax.random.split(key)
+        (params, opt_state), info = jax.lax.scan(epoch, (params, opt_state),
                                                  jax.random.split(k_ep, cfg.epochs))
-        n_done = jp.sum(dones)
-        metrics = {k: jp.mean(v) for k, v in info.items()}
-        metrics.update(episodes=n_done, mean_return=jp.sum(returns) / jp.maximum(n_done, 1),
-                       mean_reward=jp.mean(traj.reward), **{k: jp.sum(v) for k, v in counts.items()})
+        finite = jp.all(jp.stack([jp.all(jp.isfinite(x)) for x in jax.tree.leaves(params)]
+                                 + [jp.all(jp.isfinite(v)) for v in info.values()]))
+        return params, opt_state, key, {k: jp.mean(v) for k, v in info.items()}, finite
+
+    def update(ts: TrainState, opt_state, critic_only) -> tuple[TrainState, Any, dict]:
+        critic_only = jp.asarray(critic_only)
+        ts_in, carry0 = ts, ts.carry
+        ts, (traj, (dones, returns, counts)) = jax.lax.scan(
+            lambda t, x: policy_step(critic_only, t, x), ts, None, length=cfg.rollout_len)
+        _, _, last_value, _ = apply(ts.params, ts.carry, ts.obs, ts.start)
+        # GAE is elementwise over envs: [T, G, B] at once.
+        adv, ret = gae(traj.reward, traj.value, traj.done, last_value[:, 0], cfg.gamma, cfg.lam)
+        params, opt_state, key, metrics, finite = jax.vmap(learn, in_axes=(0, 0, 1, 1, 1, 0, 0, None))(
+            ts.params, opt_state, traj, adv, ret, carry0, ts.key, critic_only)
+        n_done = jp.sum(dones, axis=(0, 2))
+        metrics.update(episodes=n_done, mean_return=jp.sum(returns, axis=(0, 2)) / jp.maximum(n_done, 1),
+                       mean_reward=jp.mean(traj.reward, axis=(0, 2)),
+                       **{k: jp.sum(v, axis=0) for k, v in counts.items()})
         # A non-finite loss or parameter ends training at the stage level (the caller keeps its
         # last good checkpoint); the flag costs one reduction per iteration.
-        metrics["finite"] = jp.all(jp.stack([jp.all(jp.isfinite(x)) for x in jax.tree.leaves(params)]
-                                            + [jp.all(jp.isfinite(v)) for v in info.values()]))
+        metrics["finite"] = finite
         out = ts._replace(params=params, key=key)
         out = jax.tree.map(lambda new, old: jax.lax.convert_element_type(new, old.dtype), out, ts_in)
         return out, opt_state, metrics
 
-    return jax.jit(update), tx
+    return update

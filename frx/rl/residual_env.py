@@ -12,6 +12,11 @@ The frozen parameters and the start bank travel in the env state (`ResidualConte
 than being closed over: closed-over arrays become constants of the compiled program, so each
 phase would compile its own; as arguments, all three phases share one program (and the
 persistent compilation cache serves the second and third).
+
+The env is grouped (ppo.make_update's `groups`): G phase runs, each with its own context
+(base, bank, phase, predictor), B envs each. The simulator and the cameras step all G x B envs
+as one batch, which keeps a GPU busier than G runs of B; the base and the residual's frozen
+features run per group (vmapped over the context). G = 1 is a single phase.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from frx.sim.wrench_task import EnvState, WrenchTask, finite_state
 
 
 class ResidualContext(NamedTuple):
+    """One phase run's data; the env takes G of them stacked (`stack_contexts`)."""
+
     base_params: Any
     trunk_params: Any
     bank: dict  # start states of the phase, leading axis = bank entry
@@ -42,10 +49,16 @@ class ResidualContext(NamedTuple):
 
 
 class ResidualEnvState(NamedTuple):
-    task: EnvState
+    task: EnvState  # leaves [G, B, ...]
     chunk: base_lib.ChunkState
-    base_action: jax.Array  # [B, 7] the base's action for the current observation
-    ctx: ResidualContext
+    base_action: jax.Array  # [G, B, 7] the base's action for the current observation
+    ctx: ResidualContext  # leaves [G, ...]
+
+
+def stack_contexts(ctxs: list[ResidualContext]) -> ResidualContext:
+    """G contexts (same shapes: banks resampled to one size, predictors of one architecture)
+    as one with a leading group axis."""
+    return jax.tree.map(lambda *x: jp.stack([jp.asarray(v) for v in x]), *ctxs)
 
 
 def base_obs(task: WrenchTask, state: EnvState, imgs: dict) -> dict:
@@ -90,39 +103,55 @@ def terminal_reward(success: jax.Array, shaping: Shaping | None, params: Any,
     beta = success.astype(jp.float32)
     if shaping is None:
         return beta
+    # Grouped: `use_shaping` [G] against success [G, B] (and a vmapped `shaping`).
     use = jp.asarray(use_shaping)
-    p = jax.lax.cond(jp.any(success) & use, lambda: shaping(params, render()).astype(jp.float32),
+    use = jp.broadcast_to(use.reshape(use.shape + (1,) * (success.ndim - use.ndim)), success.shape)
+    p = jax.lax.cond(jp.any(success & use), lambda: shaping(params, render()).astype(jp.float32),
                      lambda: jp.zeros_like(beta))
     return jp.where(use, jp.where(success, beta * p, 0.0), beta)
 
 
 def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha: float,
-             shaping: Shaping | None = None) -> Env:
+             shaping: Shaping | None = None, groups: int = 1) -> Env:
+    """The grouped env of `groups` phase runs of `num_envs` envs each (see the module doc)."""
+    G, B = groups, num_envs
     images = jax.vmap(task.images)
+    flat = lambda t: jax.tree.map(lambda x: x.reshape((G * B,) + x.shape[2:]), t)  # noqa: E731
+    grouped = lambda t: jax.tree.map(lambda x: x.reshape((G, B) + x.shape[1:]), t)  # noqa: E731
+    starts = jax.vmap(lambda bank, phase, key: sample_starts(task, bank, phase, key, B))
+    sample_chunk = jax.vmap(policy.sample_chunk)
+    features = jax.vmap(frozen_wrist_features)
+    shaping_g = jax.vmap(shaping) if shaping is not None else None
 
-    def observe(ctx: ResidualContext, es: EnvState, chunk, key):
-        imgs = images(es)
-        action, chunk = base_lib.act(policy, ctx.base_params, base_obs(task, es, imgs), es.phase, chunk, key)
-        obs = {"wrist_feat": frozen_wrist_features(ctx.trunk_params, imgs["wrist"]),
-               "proprio": jax.vmap(task.proprio)(es), "base_action": action}
-        return obs, action, chunk
+    def split2(keys):
+        return tuple(jp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0))
 
-    def reset(key, ctx: ResidualContext):
-        k_s, k_b = jax.random.split(key)
-        es = sample_starts(task, ctx.bank, ctx.phase, k_s, num_envs)
-        obs, action, chunk = observe(ctx, es, base_lib.initial_state(policy, num_envs), k_b)
+    def observe(ctx: ResidualContext, es: EnvState, chunk, keys):
+        imgs = grouped(images(flat(es)))
+        obs = {"third": imgs["third"], "wrist": imgs["wrist"],
+               "proprio": grouped(jax.vmap(task.proprio)(flat(es)))}
+        action, chunk = base_lib.act(policy, ctx.base_params, obs, es.phase, chunk, keys, sample=sample_chunk)
+        return ({"wrist_feat": features(ctx.trunk_params, imgs["wrist"]), "proprio": obs["proprio"],
+                 "base_action": action}, action, chunk)
+
+    def reset(keys, ctx: ResidualContext):
+        k_s, k_b = split2(keys)
+        es = starts(ctx.bank, ctx.phase, k_s)
+        chunk = jax.tree.map(lambda x: jp.broadcast_to(x, (G,) + x.shape), base_lib.initial_state(policy, B))
+        obs, action, chunk = observe(ctx, es, chunk, k_b)
         return ResidualEnvState(es, chunk, action, ctx), obs
 
-    def step(s: ResidualEnvState, residual: jax.Array, key: jax.Array):
-        k_s, k_b = jax.random.split(key)
+    def step(s: ResidualEnvState, residual: jax.Array, keys: jax.Array):
+        k_s, k_b = split2(keys)
         action = s.base_action + alpha * residual
-        nxt = task.batched.step_batch(s.task, action)
-        beta = terminal_reward(nxt.success & ~s.task.done, shaping, s.ctx.shaping_params,
-                               lambda: images(nxt), s.ctx.use_shaping)
+        nxt = grouped(task.batched.step_batch(flat(s.task), flat(action)))
+        beta = terminal_reward(nxt.success & ~s.task.done, shaping_g, s.ctx.shaping_params,
+                               lambda: grouped(images(flat(nxt))), s.ctx.use_shaping)
         done = nxt.done
+
         def restart(nxt):
-            fresh = sample_starts(task, s.ctx.bank, s.ctx.phase, k_s, num_envs)
-            return jax.tree.map(lambda a, b: jp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
+            fresh = starts(s.ctx.bank, s.ctx.phase, k_s)
+            return jax.tree.map(lambda a, b: jp.where(done.reshape(done.shape + (1,) * (a.ndim - 2)), a, b),
                                 fresh, nxt)
 
         # Drawing starts costs a reset and a forward per env: only pay it when an episode ended.

@@ -1,4 +1,5 @@
-"""train-residual: PPO on a residual over the frozen base policy of one phase.
+"""train-residual: PPO on a residual over the frozen base policy of one phase (or of several
+phases at once, as independent runs in one program).
 
 Critic-only warm-up (actor frozen, base actions only), then joint training. Reward is
 beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight: `use_shaping`). Both rewards run the
@@ -16,6 +17,7 @@ import hashlib
 import json
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jp
@@ -27,99 +29,161 @@ from frx import checkpoints, parallel
 from frx.errors import TrainingDiverged
 from frx.policies.encoder import wrist_trunk_params
 from frx.rl import ppo
-from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env
+from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env, stack_contexts
 from frx.sim.wrench_task import WrenchTask
 from frx.stages.evaluate import residual_net
 from frx.stages.train_base import load_policy
 
 
-def run(task: WrenchTask, base_dir: Path, bank: dict, phase: int, out_dir: Path, flow,
-        ppo_cfg: ppo.PPOConfig, warmup_iters: int, iters: int, alpha: float, seed: int,
-        net_sizes: dict, bank_size: int, shaping=None, checkpoint_every: int = 10,
-        shaping_params=None, use_shaping: bool = False) -> dict:
-    """`bank`: the phase's start states (state_io arrays), resampled to `bank_size`."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    policy, base_params = load_policy(task, flow, base_dir)
-    bank = {k: jp.asarray(v) for k, v in fixed_size_bank(bank, bank_size, seed).items()}
-    ctx = ResidualContext(base_params, wrist_trunk_params(base_params), bank, jp.asarray(phase, jp.int32),
-                          shaping_params, jp.asarray(bool(use_shaping and shaping is not None)))
+class PhaseRun(NamedTuple):
+    """One phase's residual run: its frozen base, start bank, output folder and reward."""
+
+    phase: int  # 0-based
+    base_dir: Path
+    bank: dict  # the phase's start states (state_io arrays), resampled to `bank_size`
+    out_dir: Path
+    shaping_params: Any = None  # the next boundary's predictor (foresight) or zeros of its shape
+    use_shaping: bool = False
+
+
+def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, warmup_iters: int,
+        iters: int, alpha: float, seed: int, net_sizes: dict, bank_size: int, shaping=None,
+        checkpoint_every: int = 10) -> list[dict]:
+    """Train the residuals of `runs` together: one PPO program over len(runs) groups whose
+    envs the simulator steps as one batch (ppo.make_update's `groups`). Each run computes what
+    it would alone (same keys, own optimiser and losses) and keeps its own curve, checkpoints,
+    params and metrics in its `out_dir`, so a run resumes alone or in any group. Runs whose
+    checkpoints stand at different iterations train in separate groups, one after another."""
+    for r in runs:
+        r.out_dir.mkdir(parents=True, exist_ok=True)
+    fps = [_fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, r.phase,
+                        bool(r.use_shaping and shaping is not None)) for r in runs]
+    resumed = [_resume(r.out_dir / "ckpt", fp) for r, fp in zip(runs, fps, strict=True)]
+    at = sorted({d for _, d, _ in resumed})
+    if len(at) > 1:
+        out = {}
+        for d in at:
+            part = [i for i, (_, done, _) in enumerate(resumed) if done == d]
+            for i, m in zip(part, run(task, [runs[i] for i in part], flow, ppo_cfg, warmup_iters, iters,
+                                      alpha, seed, net_sizes, bank_size, shaping, checkpoint_every),
+                            strict=True):
+                out[i] = m
+        return [out[i] for i in range(len(runs))]
+    done = at[0]
+    G = len(runs)
+    names = ", ".join(str(r.phase + 1) for r in runs)
+    loaded = [load_policy(task, flow, r.base_dir) for r in runs]
+    policy = loaded[0][0]
+    ctx = stack_contexts([ResidualContext(
+        params, wrist_trunk_params(params),
+        {k: jp.asarray(v) for k, v in fixed_size_bank(r.bank, bank_size, seed).items()},
+        jp.asarray(r.phase, jp.int32), r.shaping_params,
+        jp.asarray(bool(r.use_shaping and shaping is not None)))
+        for r, (_, params) in zip(runs, loaded, strict=True)])
     net = residual_net(**net_sizes)
-    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping)
-    ts = ppo.init(jax.random.PRNGKey(seed), env, net, ppo_cfg, ctx)
-    opt = tx.init(ts.params)
+    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, G)
+    ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * G), env, net, ppo_cfg, ctx, groups=G)
+    opt = jax.vmap(tx.init)(ts.params)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
-    # Everything that shapes the trajectory except the iteration count (extending a run resumes it).
-    fingerprint = hashlib.sha256(json.dumps(
-        [dataclasses.asdict(ppo_cfg), warmup_iters, alpha, seed, net_sizes, bank_size, phase,
-         bool(use_shaping and shaping is not None)], sort_keys=True, default=str).encode()).hexdigest()[:16]
-    rows, done, prior_s = _resume(out_dir / "ckpt", fingerprint, (ts, opt))
+    rows = [list(rr) for rr, _, _ in resumed]
+    prior_s = max(p for _, _, p in resumed)
     if done:
-        ts, opt = checkpoints.load_state(out_dir / "ckpt", (ts, opt))
-        print(f"train-residual phase {phase + 1}: resuming at iteration {done} of {len(schedule)}")
+        ts, opt = _stack([checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
+                          for g, r in enumerate(runs)])
+        print(f"train-residual phase {names}: resuming at iteration {done} of {len(schedule)}")
     parallel.check_batch(ppo_cfg.num_envs, "ppo.num_envs")
-    ts, opt = ppo.shard(ts, ppo_cfg.num_envs), parallel.replicate(opt)
+    ts, opt = ppo.shard(ts, ppo_cfg.num_envs, axis=1), parallel.replicate(opt)
     # Frozen params and the start bank are shared by all envs: replicated, whatever their shapes.
     ts = ts._replace(env_state=ts.env_state._replace(ctx=parallel.replicate(ts.env_state.ctx)))
     t0 = time.time() - prior_s
-    csv = out_dir / "curve.csv"
-    csv.write_text(_CSV_HEADER + "".join(",".join(map(str, r)) + "\n" for r in rows))
-    tb = SummaryWriter(str(out_dir / "tb"), purge_step=done or None)
-    nan_total = float(sum(r[7] for r in rows if len(r) > 7))
-    bar = tqdm(range(done, len(schedule)), desc=f"train-residual phase {phase + 1}", unit="it",
+    for r, rr in zip(runs, rows, strict=True):
+        (r.out_dir / "curve.csv").write_text(_CSV_HEADER + "".join(",".join(map(str, x)) + "\n" for x in rr))
+    tbs = [SummaryWriter(str(r.out_dir / "tb"), purge_step=done or None) for r in runs]
+    nan_total = [float(sum(x[7] for x in rr if len(x) > 7)) for rr in rows]
+    bar = tqdm(range(done, len(schedule)), desc=f"train-residual phase {names}", unit="it",
                initial=done, total=len(schedule))
     for k in bar:
         stage, critic_only = schedule[k]
         if k == warmup_iters:
-            opt = tx.init(ts.params)  # joint training starts with fresh Adam moments
+            opt = jax.vmap(tx.init)(ts.params)  # joint training starts with fresh Adam moments
         new_ts, new_opt, m = update(ts, opt, critic_only)
-        m = jax.tree.map(float, m)
-        if not m.pop("finite"):
-            last = checkpoints.load_meta(out_dir / "ckpt")
-            kept = (f"the last good checkpoint (iteration {len(last['rows'])}) is intact in "
-                    f"{out_dir / 'ckpt'}" if last else "no checkpoint had been written yet")
-            tb.close()
+        m = {key: np.asarray(v, np.float64) for key, v in m.items()}
+        bad = [runs[g].phase + 1 for g in range(G) if not m["finite"][g]]
+        if bad:
+            kept = []
+            for r in runs:
+                last = checkpoints.load_meta(r.out_dir / "ckpt")
+                kept.append(f"phase {r.phase + 1}: " + (
+                    f"the last good checkpoint (iteration {len(last['rows'])}) is intact in "
+                    f"{r.out_dir / 'ckpt'}" if last else "no checkpoint had been written yet"))
+            for tb in tbs:
+                tb.close()
             raise TrainingDiverged(
-                f"train-residual phase {phase + 1}: iteration {k} gave a non-finite loss or parameters; "
-                f"stopped before saving anything from it; {kept}. Lower ppo.lr or residual.alpha and re-run")
+                f"train-residual phase {', '.join(map(str, bad))}: iteration {k} gave a non-finite loss or "
+                f"parameters; stopped before saving anything from it; {'; '.join(kept)}. "
+                f"Lower ppo.lr or residual.alpha and re-run")
         ts, opt = new_ts, new_opt
-        nan_total += m.get("nan_resets", 0.0)
-        # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
-        row = [k, stage, m["mean_return"], m["episodes"], m["v_loss"], m.get("approx_kl", 0.0),
-               round(time.time() - t0, 3), int(m.get("nan_resets", 0))]
-        rows.append(row)
-        with csv.open("a") as f:
-            f.write(",".join(map(str, row)) + "\n")
-        for name in ("mean_return", "episodes", "v_loss", "approx_kl", "nan_resets"):
-            if name in m:
-                tb.add_scalar(f"{stage}/{name}", m[name], k)
-        bar.set_postfix(stage=stage, success=f"{m['mean_return']:.3f}", eps=int(m["episodes"]),
-                        nan=int(nan_total))
+        for g, r in enumerate(runs):
+            mg = {key: float(v[g]) for key, v in m.items()}
+            nan_total[g] += mg.get("nan_resets", 0.0)
+            # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
+            row = [k, stage, mg["mean_return"], mg["episodes"], mg["v_loss"], mg.get("approx_kl", 0.0),
+                   round(time.time() - t0, 3), int(mg.get("nan_resets", 0))]
+            rows[g].append(row)
+            with (r.out_dir / "curve.csv").open("a") as f:
+                f.write(",".join(map(str, row)) + "\n")
+            for name in ("mean_return", "episodes", "v_loss", "approx_kl", "nan_resets"):
+                if name in mg:
+                    tbs[g].add_scalar(f"{stage}/{name}", mg[name], k)
+        bar.set_postfix(stage=stage, success="/".join(f"{v:.3f}" for v in m["mean_return"]),
+                        nan=int(sum(nan_total)))
         if (k + 1) % checkpoint_every == 0 or k + 1 == len(schedule):
-            checkpoints.save_state(out_dir / "ckpt", (ts, opt), meta={
-                "fingerprint": fingerprint, "rows": rows, "wall_s": time.time() - t0})
-    tb.close()
-    checkpoints.save(out_dir / "params", ts.params)
-    joint = [r for r in rows if r[1] == "joint"]
-    metrics = {"phase": phase + 1, "iterations": iters, "warmup_iterations": warmup_iters,
-               "ppo": dataclasses.asdict(ppo_cfg), "alpha": alpha,
-               "samples": (warmup_iters + iters) * ppo_cfg.num_envs * ppo_cfg.rollout_len,
-               "final_success": float(np.mean([r[2] for r in joint[-5:]])) if joint else None,
-               "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None,
-               "nan_resets": int(nan_total)}
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return metrics
+            for g, r in enumerate(runs):
+                checkpoints.save_state(r.out_dir / "ckpt", _group(g, (ts, opt)), meta={
+                    "fingerprint": fps[g], "rows": rows[g], "wall_s": time.time() - t0})
+    for tb in tbs:
+        tb.close()
+    out = []
+    for g, r in enumerate(runs):
+        checkpoints.save(r.out_dir / "params", _group(g, ts.params))
+        joint = [x for x in rows[g] if x[1] == "joint"]
+        metrics = {"phase": r.phase + 1, "iterations": iters, "warmup_iterations": warmup_iters,
+                   "ppo": dataclasses.asdict(ppo_cfg), "alpha": alpha,
+                   "samples": (warmup_iters + iters) * ppo_cfg.num_envs * ppo_cfg.rollout_len,
+                   "final_success": float(np.mean([x[2] for x in joint[-5:]])) if joint else None,
+                   "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None,
+                   "nan_resets": int(nan_total[g]), "trained_with_phases": [x.phase + 1 for x in runs]}
+        (r.out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        out.append(metrics)
+    return out
+
+
+def _group(g: int, tree):
+    return jax.tree.map(lambda x: x[g], tree)
+
+
+def _stack(trees: list):
+    return jax.tree.map(lambda *x: jp.stack([jp.asarray(v) for v in x]), *trees)
+
+
+def _fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, phase, use_shaping) -> str:
+    """Everything that shapes one run's trajectory except the iteration count (extending a run
+    resumes it) and the runs it is grouped with (they do not change it)."""
+    return hashlib.sha256(json.dumps(
+        [dataclasses.asdict(ppo_cfg), warmup_iters, alpha, seed, net_sizes, bank_size, phase,
+         use_shaping], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 @functools.cache  # phases (and reward kinds) with the same shapes share one traced program
-def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: float, shaping):
-    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping)
-    update, tx = ppo.make_update(env, net, ppo_cfg)
+def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: float, shaping, groups: int = 1):
+    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping, groups)
+    update, tx = ppo.make_update(env, net, ppo_cfg, groups)
     return env, update, tx
 
 
 _CSV_HEADER = "iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s,nan_resets\n"
 
-def _resume(ckpt: Path, fingerprint: str, like) -> tuple[list, int, float]:
+def _resume(ckpt: Path, fingerprint: str) -> tuple[list, int, float]:
     """(rows so far, iterations done, wall seconds spent) from a checkpoint of the same run."""
     meta = checkpoints.load_meta(ckpt)
     if meta is None:
