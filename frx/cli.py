@@ -169,7 +169,9 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
             rows.append(r)
             typer.echo(f"{r['batch']:>6} {str(r['render']):>6} {r['steps_per_s']:>12.0f} "
                        f"{r['compile_s']:>10.1f}")
-    typer.echo(f"device: {rows[0]['device']}; camera ray cast: {task.camera_config.cast}")
+    import jax
+
+    typer.echo(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}")
     result = {"throughput": rows, "contacts_per_env": contacts_per_env(task),
               "substeps": task.config.substeps, "solver_iterations": int(task.mjx_model.opt.iterations)}
     if cfg.bench.get("bounds_batch"):

@@ -14,6 +14,7 @@ import time
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jp
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
@@ -75,25 +76,53 @@ def test_train_residual(run_dir):
         assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
         assert (out / "params").is_dir() and (out / "manifest.json").exists()
         assert json.loads((out / "metrics.json").read_text())["trained_with_phases"] == [1, 2, 3]
+    # --force trains again from iteration 0 (not a resume of the finished ckpt), here alone.
     out = run_dir / "residual" / "constant" / "phase_3"
-    grouped, grouped_curve = _leaves(out / "params"), (out / "curve.csv").read_text().splitlines()
-    # --force trains again from iteration 0 (not a resume of the finished ckpt), here alone: a
-    # phase trained alone computes what it computed beside the other two.
     _frx("train-residual", "--phase", "3", "reward=constant", f"run_dir={run_dir}", "--force")
     m = json.loads((out / "metrics.json").read_text())
     assert m["resumed_at_iteration"] is None and m["trained_with_phases"] == [3]
-    alone = (out / "curve.csv").read_text().splitlines()
-    assert len(alone) == 1 + 2
-    for a, b in zip(grouped_curve[1:], alone[1:], strict=True):  # success rate, episodes, value loss
-        np.testing.assert_allclose([float(x) for x in a.split(",")[2:5]],
-                                   [float(x) for x in b.split(",")[2:5]], rtol=1e-4, atol=1e-5)
-    moved = 0.0
-    for (k, x), (_, y) in zip(grouped, _leaves(out / "params"), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5, err_msg=str(k))
-    for (_, x), (_, y) in zip(grouped, _leaves(run_dir / "residual" / "constant" / "phase_2" / "params"),
-                              strict=True):
-        moved = max(moved, float(np.abs(np.asarray(x) - np.asarray(y)).max()))
-    assert moved > 1e-4  # phases 2 and 3 trained to different parameters: the check can fail
+    assert len((out / "curve.csv").read_text().splitlines()) == 1 + 2
+
+
+def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir):
+    """The grouped env's group g starts as a run of phase g alone would: its own bank, phase,
+    base policy and key. (Stepping is compared only loosely: MJX's float rounding depends on the
+    batch size, and the untrained smoke bases make the contact dynamics chaotic, so 4 envs and
+    12 envs part after a few steps; the grouped PPO itself is checked exactly in test_ppo.)"""
+    from frx import config as frx_config
+    from frx.cli import _flow, make_task
+    from frx.rl.residual_env import make_env
+    from frx.sim import state_io
+    from frx.stages import train_residual as tr
+
+    cfg = frx_config.load("wrench", ["scale=smoke", f"run_dir={run_dir}"])
+    task = make_task(cfg)
+    runs = [tr.PhaseRun(k, run_dir / "base" / f"phase_{k + 1}",
+                        state_io.load(run_dir / "demos" / f"start_{name}.npz"), run_dir / "unused")
+            for k, name in enumerate(("grasp", "insert", "rotate"))]
+
+    def reset(group):
+        policy, ctx = tr.group_context(task, group, _flow(cfg), 4, 0)
+        env = make_env(task, policy, 2, 0.1, groups=len(group))
+        keys = jp.stack([jax.random.PRNGKey(11 + r.phase) for r in group])
+        s, obs = jax.jit(env.reset)(keys, ctx)
+        step = jax.jit(env.step)(s, jp.zeros((len(group), 2, 7)), keys)
+        return s, obs, step
+
+    def qpos(s):
+        return np.asarray(s.task.data.qpos)
+
+    s3, obs3, step3 = reset(runs)
+    assert np.asarray(s3.task.phase).tolist() == [[0, 0], [1, 1], [2, 2]]
+    for g, r in enumerate(runs):
+        s1, obs1, step1 = reset([r])
+        for k in obs1:
+            np.testing.assert_allclose(np.asarray(obs3[k][g]), np.asarray(obs1[k][0]), atol=1e-5, err_msg=k)
+        np.testing.assert_allclose(qpos(s3)[g], qpos(s1)[0], atol=1e-6)
+        # One control step later the groups still agree to rounding (they part later, see above).
+        np.testing.assert_allclose(qpos(step3[0])[g], qpos(step1[0])[0], atol=1e-3)
+    # ...and the groups really differ: three phases' starts, not one copied.
+    assert np.abs(qpos(s3)[0] - qpos(s3)[2]).max() > 1e-3
 
 
 def test_backward(run_dir):

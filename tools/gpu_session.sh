@@ -68,7 +68,7 @@ for s in "$@"; do
         # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)
     # the group counts (phase runs stepped as one batch), one program pair each.
     bench-policy) for pb in ${POLICY_BATCHES:-2048}; do for pg in ${POLICY_GROUPS:-1}; do
-             step "bench-policy-$pb-g$pg" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[$pb]" \
+             step "bench-policy-$pb-g$pg" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" \
                bench.render_only=true bench.policy_batch="$pb" bench.policy_groups="$pg" \
                --json "$DEV/res/bench_policy_${pb}_g$pg.json" || break 2; done; done ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;

@@ -72,14 +72,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     done = at[0]
     G = len(runs)
     names = ", ".join(str(r.phase + 1) for r in runs)
-    loaded = [load_policy(task, flow, r.base_dir) for r in runs]
-    policy = loaded[0][0]
-    ctx = stack_contexts([ResidualContext(
-        params, wrist_trunk_params(params),
-        {k: jp.asarray(v) for k, v in fixed_size_bank(r.bank, bank_size, seed).items()},
-        jp.asarray(r.phase, jp.int32), r.shaping_params,
-        jp.asarray(bool(r.use_shaping and shaping is not None)))
-        for r, (_, params) in zip(runs, loaded, strict=True)])
+    policy, ctx = group_context(task, runs, flow, bank_size, seed, shaping)
     net = residual_net(**net_sizes)
     env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, G)
     ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * G), env, net, ppo_cfg, ctx, groups=G)
@@ -156,6 +149,19 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
         (r.out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
         out.append(metrics)
     return out
+
+
+def group_context(task: WrenchTask, runs: list[PhaseRun], flow, bank_size: int, seed: int,
+                  shaping=None) -> tuple[Any, ResidualContext]:
+    """(base policy, the runs' contexts stacked into one) for the grouped residual env."""
+    loaded = [load_policy(task, flow, r.base_dir) for r in runs]
+    ctx = stack_contexts([ResidualContext(
+        params, wrist_trunk_params(params),
+        {k: jp.asarray(v) for k, v in fixed_size_bank(r.bank, bank_size, seed).items()},
+        jp.asarray(r.phase, jp.int32), r.shaping_params,
+        jp.asarray(bool(r.use_shaping and shaping is not None)))
+        for r, (_, params) in zip(runs, loaded, strict=True)])
+    return loaded[0][0], ctx
 
 
 def _group(g: int, tree):
