@@ -85,10 +85,11 @@ def test_train_residual(run_dir):
 
 
 def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir):
-    """The grouped env's group g starts as a run of phase g alone would: its own bank, phase,
-    base policy and key. (Stepping is compared only loosely: MJX's float rounding depends on the
-    batch size, and the untrained smoke bases make the contact dynamics chaotic, so 4 envs and
-    12 envs part after a few steps; the grouped PPO itself is checked exactly in test_ppo.)"""
+    """In the grouped env a group's envs follow from its own context (bank, phase, base) and
+    key alone, not from where it sits in the group: the same three runs in two orders give the
+    same per-run states and observations through reset and two steps (one compiled program;
+    compared across orders, since MJX's rounding depends on the batch size and the untrained
+    smoke bases make contacts chaotic). The grouped PPO itself is checked exactly in test_ppo."""
     from frx import config as frx_config
     from frx.cli import _flow, make_task
     from frx.rl.residual_env import make_env
@@ -100,29 +101,31 @@ def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_
     runs = [tr.PhaseRun(k, run_dir / "base" / f"phase_{k + 1}",
                         state_io.load(run_dir / "demos" / f"start_{name}.npz"), run_dir / "unused")
             for k, name in enumerate(("grasp", "insert", "rotate"))]
+    policy, _ = tr.group_context(task, runs[:1], _flow(cfg), 4, 0)
+    env = make_env(task, policy, 2, 0.1, groups=3)
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    residual = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 7))  # one per run, moved with it
 
-    def reset(group):
-        policy, ctx = tr.group_context(task, group, _flow(cfg), 4, 0)
-        env = make_env(task, policy, 2, 0.1, groups=len(group))
-        keys = jp.stack([jax.random.PRNGKey(11 + r.phase) for r in group])
-        s, obs = jax.jit(env.reset)(keys, ctx)
-        step = jax.jit(env.step)(s, jp.zeros((len(group), 2, 7)), keys)
-        return s, obs, step
+    def roll(order):
+        _, ctx = tr.group_context(task, [runs[i] for i in order], _flow(cfg), 4, 0)
+        keys = jp.stack([jax.random.PRNGKey(11 + i) for i in order])
+        s, obs = reset(keys, ctx)
+        seen = [(np.asarray(s.task.data.qpos), {k: np.asarray(v) for k, v in obs.items()})]
+        for t in range(2):
+            s, obs, *_ = step(s, residual[np.asarray(order)], keys + t + 1)
+            seen.append((np.asarray(s.task.data.qpos), {k: np.asarray(v) for k, v in obs.items()}))
+        return np.asarray(s.task.phase), seen
 
-    def qpos(s):
-        return np.asarray(s.task.data.qpos)
-
-    s3, obs3, step3 = reset(runs)
-    assert np.asarray(s3.task.phase).tolist() == [[0, 0], [1, 1], [2, 2]]
-    for g, r in enumerate(runs):
-        s1, obs1, step1 = reset([r])
-        for k in obs1:
-            np.testing.assert_allclose(np.asarray(obs3[k][g]), np.asarray(obs1[k][0]), atol=1e-5, err_msg=k)
-        np.testing.assert_allclose(qpos(s3)[g], qpos(s1)[0], atol=1e-6)
-        # One control step later the groups still agree to rounding (they part later, see above).
-        np.testing.assert_allclose(qpos(step3[0])[g], qpos(step1[0])[0], atol=1e-3)
-    # ...and the groups really differ: three phases' starts, not one copied.
-    assert np.abs(qpos(s3)[0] - qpos(s3)[2]).max() > 1e-3
+    phase_a, a = roll([0, 1, 2])
+    phase_b, b = roll([2, 0, 1])
+    assert phase_a[:, 0].tolist() == [0, 1, 2] and phase_b[:, 0].tolist() == [2, 0, 1]
+    for (qa, oa), (qb, ob) in zip(a, b, strict=True):
+        for run, pos_b in ((0, 1), (1, 2), (2, 0)):  # run i sits at position i in a, pos_b in b
+            np.testing.assert_allclose(qa[run], qb[pos_b], atol=1e-6)
+            for k in oa:
+                np.testing.assert_allclose(oa[k][run], ob[k][pos_b], atol=1e-5, err_msg=k)
+    # ...and the runs really differ: three phases' starts, not one copied.
+    assert np.abs(a[0][0][0] - a[0][0][2]).max() > 1e-3
 
 
 def test_backward(run_dir):
