@@ -5,7 +5,8 @@
 # warm machine keeps the ignored .device/ folder between calls) are skipped.
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
 # Steps: bench (4096 envs + bounds), bench-sizes, bench-dense, demos (paper-scale expert demos =
-# the expert success measurement), base, res1..res3 (train-residual, reward=constant), backward
+# the expert success measurement), base, res1..res3 (train-residual, reward=constant), res123
+# (the three at once, grouped), backward
 # (Algorithm 1), eval, eval-all, coupling. RES_ARGS / EVAL_ARGS add overrides to those stages. SCALE (default paper) and DEADLINE (seconds for the whole call,
 # default 570) are read from the environment.
 set -uo pipefail
@@ -79,6 +80,9 @@ for s in "$@"; do
 print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") || break
           echo "$k" > "$DEV/res/weakest.txt"
           step resw "${cli[@]}" train-residual --phase "$k" reward=constant scale=$SCALE run_dir="$RUN" ${RES_ARGS:-} ;;
+    # res123: the three constant residuals as one grouped program (what `frx reproduce` runs).
+    res123) step res123 "${cli[@]}" train-residual --phase 1,2,3 reward=constant scale=$SCALE \
+             run_dir="$RUN" ${RES_ARGS:-} ;;
     res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE \
              run_dir="$RUN" ${RES_ARGS:-} ;;
     # reproduce: the whole `make reproduce` in one process; a call cut at DEADLINE leaves finished
