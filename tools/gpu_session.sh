@@ -18,11 +18,11 @@ DEADLINE=${DEADLINE:-570}
 START=$(date +%s)
 mkdir -p "$OUT" "$DEV" "$RUN" "$DEV/res"
 # A machine taken back mid-session loses the run dir: every pack also sends home state.tar.gz (the
-# run dir less the demo dataset, PPO checkpoints and kept eval terminals, with the .done marks).
-# Carried back as .device/seed/state.tar.gz, it seeds a fresh machine's run dir, so the finished
-# stages (demos' start banks, bases, residual params) need not run again.
-if [ -f "$DEV/seed/state.tar.gz" ] && [ ! -f "$RUN/.done-demos" ]; then
-  tar -xzf "$DEV/seed/state.tar.gz" -C "$DEV" && echo "== seeded run dir from .device/seed/state.tar.gz"
+# run dir less the demo dataset, PPO checkpoints and kept eval terminals, with the .done marks) as
+# state.tar.gz.part-a, -b, ... Those parts carried back in .device/seed/ seed a fresh machine's
+# run dir, so the finished stages (demos' start banks, bases, residual params) need not run again.
+if ls "$DEV"/seed/state.tar.gz.part-* > /dev/null 2>&1 && [ ! -f "$RUN/.done-demos" ]; then
+  cat "$DEV"/seed/state.tar.gz.part-* | tar -xzf - -C "$DEV" && echo "== seeded run dir from .device/seed"
 fi
 if [ ! -f "$DEV/site/.ok" ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$DEV/site" \
@@ -38,9 +38,10 @@ frx() { python3 -m frx.cli "$@" 2>&1 | grep -v -i warp; }
 pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$DEV" && find res run \( -name '*.json' -o -name '*.csv' -o -name '*.md' -o -name '*.png' \
   -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -)
-  (cd "$DEV" && tar -czf "$OUT/state.tar.gz" --exclude=demos.npz --exclude=ckpt --exclude=terminals run)
-  # $OUT files come back only up to 16 MiB each.
-  [ "$(stat -c %s "$OUT/state.tar.gz")" -lt 16000000 ] || rm -f "$OUT/state.tar.gz"; }
+  # $OUT files come back only up to 16 MiB each (8 files): the state goes in 15 MB parts.
+  rm -f "$OUT"/state.tar.gz.part-*
+  (cd "$DEV" && tar -czf - --exclude=demos.npz --exclude=ckpt --exclude=terminals run \
+    | split -b 15000000 -a 1 - "$OUT/state.tar.gz.part-"); }
 step() {
   local name=$1; shift
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
