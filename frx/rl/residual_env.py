@@ -55,9 +55,10 @@ class ResidualEnvState(NamedTuple):
     ctx: ResidualContext  # leaves [G, ...]
 
 
-def stack_contexts(ctxs: list[ResidualContext]) -> ResidualContext:
+def stack_contexts(ctxs: list):
     """G contexts (same shapes: banks resampled to one size, predictors of one architecture)
-    as one with a leading group axis."""
+    as one with a leading group axis; any G trees of one structure stack the same way (the
+    stage stacks its per-run checkpoints with it)."""
     return jax.tree.map(lambda *x: jp.stack([jp.asarray(v) for v in x]), *ctxs)
 
 
@@ -127,9 +128,10 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         return tuple(jp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0))
 
     def observe(ctx: ResidualContext, es: EnvState, chunk, keys):
-        imgs = grouped(images(flat(es)))
+        es_flat = flat(es)
+        imgs = grouped(images(es_flat))
         obs = {"third": imgs["third"], "wrist": imgs["wrist"],
-               "proprio": grouped(jax.vmap(task.proprio)(flat(es)))}
+               "proprio": grouped(jax.vmap(task.proprio)(es_flat))}
         action, chunk = base_lib.act(policy, ctx.base_params, obs, es.phase, chunk, keys, sample=sample_chunk)
         return ({"wrist_feat": features(ctx.trunk_params, imgs["wrist"]), "proprio": obs["proprio"],
                  "base_action": action}, action, chunk)

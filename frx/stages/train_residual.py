@@ -81,7 +81,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     rows = [list(rr) for rr, _, _ in resumed]
     prior_s = max(p for _, _, p in resumed)
     if done:
-        ts, opt = _stack([checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
+        ts, opt = stack_contexts([checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
                           for g, r in enumerate(runs)])
         print(f"train-residual phase {names}: resuming at iteration {done} of {len(schedule)}")
     parallel.check_batch(ppo_cfg.num_envs, "ppo.num_envs")
@@ -168,8 +168,6 @@ def _group(g: int, tree):
     return jax.tree.map(lambda x: x[g], tree)
 
 
-def _stack(trees: list):
-    return jax.tree.map(lambda *x: jp.stack([jp.asarray(v) for v in x]), *trees)
 
 
 def _fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, phase, use_shaping) -> str:
