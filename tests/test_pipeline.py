@@ -84,7 +84,7 @@ def test_train_residual(run_dir):
     assert len((out / "curve.csv").read_text().splitlines()) == 1 + 2
 
 
-def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir, no_persistent_cache):
+def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir):
     """In the grouped env a group's envs follow from its own context (bank, phase, base) and
     key alone, not from where it sits in the group: the same three runs in two orders give the
     same per-run states and observations through reset and two steps (one compiled program;
