@@ -829,9 +829,13 @@ def main() -> None:
     import jax
 
     # Persist compilations across stages and runs: each stage re-traces the same MJX programs.
-    jax.config.update("jax_compilation_cache_dir", os.environ.get(
-        "JAX_COMPILATION_CACHE_DIR", os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # FRX_JAX_CACHE=off turns it off (jaxlib 0.10.2 on CPU has aborted writing an entry from a
+    # long process; see NOTES.md, session 8).
+    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR",
+                           os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
+    if cache != "off":
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     try:
         code = run_cli(sys.argv[1:])
     except KeyboardInterrupt:
