@@ -601,6 +601,10 @@ def _run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str
             clock.begin(" ".join(stage_args))
         rc = (subprocess.run([sys.executable, "-m", "frx.cli", *cmd]).returncode if isolate
               else run_cli(cmd))
+        if not isolate:
+            from frx.compiled import release_if_many_maps
+
+            release_if_many_maps()  # a CPU process would otherwise run out of memory maps
         times.append((" ".join(stage_args), time.time() - t))
         if clock is not None:
             clock.end()
@@ -829,8 +833,7 @@ def main() -> None:
     import jax
 
     # Persist compilations across stages and runs: each stage re-traces the same MJX programs.
-    # FRX_JAX_CACHE=off turns it off (jaxlib 0.10.2 on CPU has aborted writing an entry from a
-    # long process; see NOTES.md, session 8).
+    # FRX_JAX_CACHE=off turns it off.
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR",
                            os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
     if cache != "off":
