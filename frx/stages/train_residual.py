@@ -168,8 +168,6 @@ def _group(g: int, tree):
     return jax.tree.map(lambda x: x[g], tree)
 
 
-
-
 def _fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, phase, use_shaping) -> str:
     """Everything that shapes one run's trajectory except the iteration count (extending a run
     resumes it) and the runs it is grouped with (they do not change it)."""
