@@ -11,6 +11,9 @@ phase: 1          # 1..3: GRASP, INSERT, ROTATE
 seed: 0
 reward: constant  # train-residual: constant (beta) or foresight (beta * p_phi)
 
+demos:            # episodes and batch come from the scale preset
+  heldout: 0      # + expert episodes from disjoint reset keys: evaluate's oracle INSERT/ROTATE starts
+
 task:
   substeps: 10
   horizons: [160, 200, 200]
@@ -43,6 +46,16 @@ base:             # flow-matching chunk policy (the pi0 stand-in)
   depth: 3
   flow_steps: 10
   lr: 3.0e-4
+  warmup: 500       # linear lr warm-up steps, then cosine decay
+  ema: 0.999        # EMA decay of the saved weights (0: raw weights)
+  shift: 4          # random-shift augmentation, +-pixels at 64x64 (training only)
+  normalize: true   # per-dimension action/proprio normalisation from the demos
+
+ablate:           # `frx ablate-base`: recipe variants (overrides of base.*) beside the trained base
+  episodes: 512   # rollouts per variant and phase, from the training oracle starts
+  variants:       # the trained base and its no-EMA weights are always rows (no training needed)
+    no_shift: {shift: 0}
+    no_normalize: {normalize: false}
 
 residual:
   alpha: 0.1

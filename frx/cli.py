@@ -104,7 +104,7 @@ def collect_demos(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
     if _fresh(cfg, "collect-demos", out, keys, [], force):
         return
     metrics = stage.run(make_task(cfg), out, int(cfg.demos.episodes), int(cfg.demos.batch),
-                        int(cfg.seed))
+                        int(cfg.seed), heldout=int(cfg.demos.heldout))
     (out / "config.yaml").write_text(frx_config.to_yaml(cfg))
     typer.echo(f"collect-demos -> {out}")
     typer.echo("  expert success: " + ", ".join(
@@ -112,6 +112,9 @@ def collect_demos(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
     for v, m in metrics["per_variant"].items():
         rates = ", ".join(f"{k} {m[k]:.3f}" for k in ("grasp", "insert", "rotate", "full"))
         typer.echo(f"  variant {v}: {rates} ({m['episodes']} episodes)")
+    if "heldout" in metrics:
+        h = metrics["heldout"]
+        typer.echo(f"  held-out episodes (evaluation banks): {h['episodes']}, expert full {h['full']:.3f}")
     typer.echo(f"  episodes: {metrics['episodes']}  nan resets: {metrics['nan_resets']}"
                f"  wall: {metrics['wall_time_s']:.1f}s")
     _done(cfg, "collect-demos", out, keys, [], {k: metrics[k] for k in ("grasp", "insert", "rotate", "full")},
@@ -204,11 +207,9 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
 
 
 def _flow(cfg):
-    from frx.policies.flow import FlowConfig
+    from frx.stages.train_base import flow_config
 
-    b = cfg.base
-    return FlowConfig(horizon=int(b.horizon), hidden=int(b.hidden), depth=int(b.depth),
-                      steps=int(b.flow_steps))
+    return flow_config(cfg)
 
 
 def _fail(msg: str) -> None:
@@ -252,16 +253,33 @@ def train_base(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG, fo
     _need(demos_path, "collect-demos", run_dir)
     if _fresh(cfg, "train-base", run_dir / "base", keys, [demos_path], force):
         return
-    demos = state_io.load(demos_path)
-    task = make_task(cfg)
-    b = cfg.base
-    for which in (0, 1, 2, stage.E2E):
-        name = f"phase_{which + 1}" if which != stage.E2E else stage.E2E
-        m = stage.train_one(task, demos, which, _flow(cfg), int(b.steps), int(b.batch), float(b.lr),
-                            int(cfg.seed), run_dir / "base" / name)
-        typer.echo(f"train-base {name}: {m['samples']} samples, final loss {m['final_loss']:.4f}, "
-                   f"{m['wall_time_s']:.1f}s")
+    m = stage.run(make_task(cfg), state_io.load(demos_path), cfg, run_dir / "base")
+    for name, pm in m["policies"].items():
+        typer.echo(f"train-base {name}: {pm['samples']} samples, {pm['steps']} steps, final loss "
+                   f"{pm['final_loss']:.4f}")
+    typer.echo(f"train-base: {m['frames']} demo frames rendered in {m['render_s']:.1f}s, "
+               f"{m['wall_time_s']:.1f}s in all")
     _done(cfg, "train-base", run_dir / "base", keys, [demos_path], {}, t0)
+
+
+@app.command("ablate-base", context_settings=_EXTRA)
+def ablate_base(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> None:
+    """Base-recipe variants (ablate.variants) trained side by side and rolled out from the
+    training oracle starts: the ablation table the recipe is chosen on."""
+    cfg = _setup(config, ctx.args, debug)
+    from omegaconf import OmegaConf
+
+    from frx.sim import state_io
+    from frx.stages import ablate_base as stage
+
+    run_dir = Path(cfg.run_dir)
+    demos_path = run_dir / "demos" / "demos.npz"
+    _need(demos_path, "collect-demos", run_dir)
+    variants = OmegaConf.to_container(cfg.ablate.variants, resolve=True)
+    out = stage.run(make_task(cfg), state_io.load(demos_path), run_dir, cfg, variants,
+                    int(cfg.ablate.episodes), run_dir / "ablate_base")
+    typer.echo((run_dir / "ablate_base" / "ablation.md").read_text())
+    typer.echo(f"ablate-base: trained in {out['train_s']:.1f}s, {out['wall_time_s']:.1f}s in all")
 
 
 def _ppo(cfg):
@@ -748,6 +766,7 @@ def evaluate(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -> N
     from frx.sim import state_io
 
     conf = _conf(cfg, ["task", "camera", "eval.episodes", "eval.seeds", "residual.alpha"])
+    conf["oracle_banks"] = stage.eval_bank_prefix(run_dir)  # held-out (eval_*) or training (start_*)
     prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
                                                    *(q for _, _, ins in methods.values() for q in ins)}}
     partial, term_dir = run_dir / "eval" / "partial.json", run_dir / "eval" / "terminals"

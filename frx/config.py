@@ -49,6 +49,8 @@ def validate(cfg: DictConfig) -> None:
            f"{cfg.camera.height}x{cfg.camera.width}")
     _check(cfg.demos.episodes > 0, "demos.episodes", "> 0", cfg.demos.episodes)
     _check(cfg.demos.batch > 0, "demos.batch", "> 0", cfg.demos.batch)
+    _check(isinstance(cfg.demos.heldout, int) and cfg.demos.heldout >= 0, "demos.heldout",
+           "an integer >= 0", cfg.demos.heldout)
     _check(cfg.task.substeps > 0, "task.substeps", "> 0", cfg.task.substeps)
     _check(len(cfg.task.horizons) == 3 and min(cfg.task.horizons) > 0, "task.horizons",
            "three positive integers", list(cfg.task.horizons))

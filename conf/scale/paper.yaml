@@ -3,7 +3,8 @@
 scale_name: paper
 demos:
   episodes: 2560
-  batch: 2560
+  heldout: 512     # evaluation's own oracle starts (eval_*.npz), in the same batch
+  batch: 3072
 bench:
   batch_sizes: [128, 512, 1024, 2048, 4096, 8192, 16384]
   steps: 50
@@ -11,7 +12,7 @@ bench:
 coupling:
   per_point: 128
 base:
-  steps: 3000
+  steps: 20000
   batch: 256
 residual:
   bank_size: 4096          # start states per phase (resampled to this size)

@@ -3,7 +3,8 @@
 scale_name: smoke
 demos:
   episodes: 4
-  batch: 4
+  heldout: 2
+  batch: 6
 # Shorter phases and tiny frames: the expert still finishes (it needs ~50/30/40 steps).
 task:
   horizons: [80, 60, 60]
@@ -32,6 +33,8 @@ ppo:
   rollout_len: 3
   epochs: 1
   minibatches: 1
+ablate:
+  episodes: 2
 eval:
   episodes: 2
   seeds: 1

@@ -49,19 +49,36 @@ def per_phase_success(final: dict[str, np.ndarray]) -> dict[str, float]:
             "rotate": ratio(full, reached2), "full": float(full.mean()), "episodes": int(full.size)}
 
 
+HELDOUT_SEED_OFFSET = 2_000_003  # held-out expert episodes' reset keys: never a training key
+
+
+def episode_keys(seed: int, episodes: int, heldout: int) -> jax.Array:
+    """Reset keys: `episodes` demonstration episodes, then `heldout` episodes from a disjoint
+    key stream (the evaluation's oracle starts; no stage trains on them)."""
+    train = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    if heldout == 0:
+        return train
+    held = jax.random.split(jax.random.PRNGKey(seed + HELDOUT_SEED_OFFSET), heldout)
+    return jp.concatenate([train, held])
+
+
 def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
-        save_demos: bool = True) -> dict:
+        save_demos: bool = True, heldout: int = 0) -> dict:
+    """Expert episodes in batches of `batch` (demonstrations + the phase start banks), and
+    `heldout` more from disjoint reset keys in the same batches, whose boundary states become
+    the evaluation banks `eval_{grasp,insert,rotate}.npz`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     expert = Expert(task)
     steps = sum(task.config.horizons)
     rollout = _expert_chunk(task, expert, steps)
-    key = jax.random.PRNGKey(seed)
+    total = episodes + heldout
+    all_keys = episode_keys(seed, episodes, heldout)
     starts, finals, banks1, banks2, recs = [], [], [], [], []
     t0 = time.time()
-    n_batches = -(-episodes // batch)
+    n_batches = -(-total // batch)
     for i in tqdm(range(n_batches), desc="collect-demos", unit="batch"):
-        keys = jax.random.split(jax.random.fold_in(key, i), batch)
-        initial = task.batched.reset(keys)
+        idx = np.arange(i * batch, (i + 1) * batch) % total  # the last batch wraps (and is cut)
+        initial = task.batched.reset(all_keys[idx])
         starts.append(state_io.to_arrays(initial))
         final, b1, b2, rec = rollout(initial)
         finals.append(state_io.to_arrays(final))
@@ -69,22 +86,31 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
         banks2.append(state_io.to_arrays(b2))
         if save_demos:
             recs.append([np.asarray(r) for r in rec])
-    cat = lambda xs: {k: np.concatenate([x[k] for x in xs])[:episodes] for k in xs[0]}  # noqa: E731
-    final, b1, b2 = cat(finals), cat(banks1), cat(banks2)
+    cat = lambda xs: {k: np.concatenate([x[k] for x in xs])[:total] for k in xs[0]}  # noqa: E731
+    final_all, b1_all, b2_all, starts_all = cat(finals), cat(banks1), cat(banks2), cat(starts)
+    split = {"train": slice(0, episodes), "heldout": slice(episodes, total)}
+    part = lambda d, s: {k: v[split[s]] for k, v in d.items()}  # noqa: E731
+    final = part(final_all, "train")
     # GRASP's start bank is the resets the expert started from, so every phase's residual
     # training draws its starts from a stored bank in the same way.
-    state_io.save_arrays(out_dir / "start_grasp.npz", cat(starts))
     metrics = per_phase_success(final)
     variants = final["variant"]
     metrics["per_variant"] = {int(v): per_phase_success({k: a[variants == v] for k, a in final.items()})
                               for v in np.unique(variants)}
     metrics["nan_resets"] = int(final["nan_resets"].sum())
+    for s, prefix in (("train", "start"), ("heldout", "eval")):
+        if s == "heldout" and heldout == 0:
+            continue
+        fin = part(final_all, s)
+        state_io.save_arrays(out_dir / f"{prefix}_grasp.npz", part(starts_all, s))
+        ok1 = (fin["phase"] >= INSERT) | fin["success"]
+        ok2 = (fin["phase"] >= ROTATE) | fin["success"]
+        for name, bank, ok in (("insert", part(b1_all, s), ok1), ("rotate", part(b2_all, s), ok2)):
+            state_io.save_arrays(out_dir / f"{prefix}_{name}.npz", {k: v[ok] for k, v in bank.items()})
+    if heldout:
+        metrics["heldout"] = per_phase_success(part(final_all, "heldout"))
+        metrics["heldout"]["key_stream"] = f"PRNGKey(seed + {HELDOUT_SEED_OFFSET})"
     metrics["wall_time_s"] = time.time() - t0
-    ok1 = (final["phase"] >= INSERT) | final["success"]
-    ok2 = (final["phase"] >= ROTATE) | final["success"]
-    for name, bank, ok in (("start_insert", b1, ok1), ("start_rotate", b2, ok2)):
-        sel = {k: v[ok] for k, v in bank.items()}
-        state_io.save_arrays(out_dir / f"{name}.npz", sel)
     if save_demos:
         qpos, qvel, phase, action, done = (np.concatenate([r[j] for r in recs], axis=1)[:, :episodes]
                                            for j in range(5))

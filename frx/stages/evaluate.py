@@ -127,12 +127,14 @@ def renderer(task: WrenchTask):
     return jax.jit(jax.vmap(task.images))
 
 
-def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int, seeds: int):
-    """E x S start states, seed-major: seed s's episodes come from its own evaluation key."""
+def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int, seeds: int,
+            key_offset: int = EVAL_SEED_OFFSET):
+    """E x S start states, seed-major: seed s's episodes come from its own evaluation key.
+    GRASP starts from reset (evaluation-only keys) unless `banks` has a GRASP bank."""
     parts = []
     for s in range(seeds):
-        k_start = jax.random.PRNGKey(EVAL_SEED_OFFSET + s)
-        if first == GRASP:  # from reset, with evaluation-only keys
+        k_start = jax.random.PRNGKey(key_offset + s)
+        if first == GRASP and GRASP not in banks:  # from reset, with evaluation-only keys
             parts.append(task.batched.reset(jax.random.split(k_start, episodes)))
         else:  # oracle init: the expert's own states at the boundary
             bank = {k: jp.asarray(v) for k, v in banks[first].items()}
@@ -158,8 +160,10 @@ def rollout_plan(granularities: list[str]) -> dict[int, int]:
 
 
 def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granularities: list[str],
-             episodes: int, seeds: int, done: dict | None = None, on_result=None) -> dict:
-    """Success [mean, std, per-seed] per granularity.
+             episodes: int, seeds: int, done: dict | None = None, on_result=None,
+             key_offset: int = EVAL_SEED_OFFSET) -> dict:
+    """Success [mean, std, per-seed] per granularity (starts and rollout keys from
+    `key_offset`: the evaluation seeds by default; recipe selection passes training ones).
 
     All S seeds run as one batch of E x S envs (`rollout` is built for that size): one device
     program per rollout instead of S, and wider batches use the GPU far better. `done` holds
@@ -170,8 +174,9 @@ def evaluate(task: WrenchTask, rollout, method: Method, banks: dict, granulariti
     done = done or {}
     out = {g: done[g] for g in granularities if g in done}
     for first, last in rollout_plan([g for g in granularities if g not in done]).items():
-        st = parallel.shard_envs(_starts(task, banks, first, last, episodes, seeds), episodes * seeds)
-        res = rollout(method, st, jax.random.PRNGKey(EVAL_SEED_OFFSET - 1 - first))
+        st = parallel.shard_envs(_starts(task, banks, first, last, episodes, seeds, key_offset),
+                                 episodes * seeds)
+        res = rollout(method, st, jax.random.PRNGKey(key_offset - 1 - first))
         success, reached = np.asarray(res.final.success), np.asarray(res.reached)
         for name in granularities:
             a, b = GRANULARITIES[name]
@@ -244,7 +249,17 @@ def residual_params_like(task: WrenchTask, net: ActorCritic):
 
 
 def banks_from(run_dir: Path) -> dict[int, Any]:
+    """Oracle INSERT/ROTATE starts for evaluation: the held-out expert episodes' boundary states
+    (`eval_*.npz`, from reset keys no training stage used) where collect-demos made them, else
+    the training banks (`start_*.npz`; older run directories)."""
     from frx.sim import state_io
 
     d = run_dir / "demos"
-    return {INSERT: state_io.load(d / "start_insert.npz"), ROTATE: state_io.load(d / "start_rotate.npz")}
+    return {ph: state_io.load(d / f"{prefix}_{name}.npz")
+            for ph, name in ((INSERT, "insert"), (ROTATE, "rotate"))
+            for prefix in [eval_bank_prefix(run_dir)]}
+
+
+def eval_bank_prefix(run_dir: Path) -> str:
+    d = run_dir / "demos"
+    return "eval" if (d / "eval_insert.npz").exists() and (d / "eval_rotate.npz").exists() else "start"

@@ -1,16 +1,29 @@
 """train-base: behaviour cloning of flow-matching chunk policies on the expert demonstrations.
 
 One policy per phase (trained on that phase's steps of episodes that completed the phase) and
-one end-to-end policy (all steps of fully successful episodes). Demos store states, not
-pixels; each training batch is rendered on the device from the stored states.
+one end-to-end policy (all steps of fully successful episodes).
+
+The recipe is what visual BC (Diffusion Policy, ACT, pi0) relies on: many passes over the data,
+random-shift image augmentation (training only: the policy itself never augments), actions and
+proprio normalised per dimension, a learning-rate warm-up and cosine decay, and an EMA of the
+weights, which is what gets saved and evaluated.
+
+Demos store states, not pixels. Every frame a policy trains on is rendered once into device
+memory (`prerender`), so a training step is a gather + the network; the policies train as G
+independent runs of one vmapped program (`train_group`): their own params, Adam state, EMA,
+keys, samples and normalisation, the GPU busier with G x batch samples per step than with one
+policy at a time. The same grouping trains recipe variants side by side (`frx ablate-base`):
+augmentation, EMA and normalisation are per-group values, not program constants.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jp
@@ -21,10 +34,15 @@ from tqdm import tqdm
 
 from frx import checkpoints
 from frx.policies.encoder import BaseEncoder
-from frx.policies.flow import FlowConfig, FlowPolicy
+from frx.policies.flow import FlowConfig, FlowPolicy, identity_norm
 from frx.sim.wrench_task import EnvState, WrenchTask, full_precision
 
 E2E = "e2e"
+POLICIES = (0, 1, 2, E2E)  # phase index (0-based) or the end-to-end policy
+
+
+def policy_name(which: int | str) -> str:
+    return E2E if which == E2E else f"phase_{which + 1}"
 
 
 @functools.cache  # one policy object per config: programs built on it are shared across stages
@@ -32,22 +50,48 @@ def make_policy(flow: FlowConfig) -> FlowPolicy:
     return FlowPolicy(BaseEncoder, flow)
 
 
-def demo_arrays(demos: dict[str, np.ndarray], which: int | str) -> tuple[dict, np.ndarray]:
-    """Device arrays of the demos and the (t, episode) pairs a policy trains on."""
+def flow_config(cfg) -> FlowConfig:
+    b = cfg.base
+    return FlowConfig(horizon=int(b.horizon), hidden=int(b.hidden), depth=int(b.depth),
+                      steps=int(b.flow_steps))
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """One policy's training recipe. `ema`, `shift` and `normalize` may differ inside a group."""
+
+    steps: int = 3000
+    batch: int = 256
+    lr: float = 3e-4
+    warmup: int = 0  # linear learning-rate warm-up steps, then cosine decay to 0
+    ema: float = 0.0  # EMA decay of the saved weights (0: the raw weights)
+    shift: int = 0  # random-shift augmentation: +-shift pixels (edge-padded crop), training only
+    normalize: bool = False  # per-dimension action/proprio normalisation from the data
+
+    @staticmethod
+    def from_config(b) -> Recipe:
+        return Recipe(steps=int(b.steps), batch=int(b.batch), lr=float(b.lr), warmup=int(b.warmup),
+                      ema=float(b.ema), shift=int(b.shift), normalize=bool(b.normalize))
+
+
+def policy_mask(demos: dict[str, np.ndarray], which: int | str) -> np.ndarray:
+    """[T, E] bool: the (t, episode) steps policy `which` trains on."""
     phase, done = demos["phase"], demos["done"]
     final_phase = np.where(demos["success"], 3, phase[-1])  # phase reached at the end
     valid = ~done
     if which == E2E:
-        mask = valid & demos["success"][None, :]
-    else:
-        mask = valid & (phase == which) & (final_phase[None, :] > which)
-    t_idx, ep_idx = np.nonzero(mask)
+        return valid & demos["success"][None, :]
+    return valid & (phase == which) & (final_phase[None, :] > which)
+
+
+def demo_arrays(demos: dict[str, np.ndarray]) -> dict:
+    """Device arrays of the demos that rendering and chunk targets read."""
     grip = np.concatenate([-np.ones_like(demos["action"][:1, :, 6]), demos["action"][:-1, :, 6]], 0)
     arrays = {k: jp.asarray(demos[k]) for k in ("qpos", "phase", "action", "variant", "mocap_pos",
                                                  "mocap_quat", "bolt_pos")}
     arrays["gripper"] = jp.asarray(grip)
-    arrays["valid"] = jp.asarray(valid)
-    return arrays, np.stack([t_idx, ep_idx], 1).astype(np.int32)
+    arrays["valid"] = jp.asarray(~demos["done"])
+    return arrays
 
 
 def render_batch(task: WrenchTask, template: EnvState, arrays: dict, t: jax.Array, ep: jax.Array):
@@ -67,6 +111,25 @@ def render_batch(task: WrenchTask, template: EnvState, arrays: dict, t: jax.Arra
     return jax.vmap(one)(template, t, ep)
 
 
+def prerender(task: WrenchTask, arrays: dict, t_idx: np.ndarray, ep_idx: np.ndarray,
+              chunk: int = 4096) -> dict:
+    """Every listed demo frame rendered once: {third, wrist: [N, H, W, 3] uint8, proprio [N, 8]}
+    on the device. One compiled program (fixed chunk, the last one padded)."""
+    n = len(t_idx)
+    chunk = max(1, min(chunk, n))
+    template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), chunk))
+    render = jax.jit(render_batch, static_argnums=0)
+    parts = []
+    for i in tqdm(range(0, n, chunk), desc="render demo frames", unit="chunk"):
+        t = np.zeros(chunk, np.int32)
+        ep = np.zeros(chunk, np.int32)
+        m = min(chunk, n - i)
+        t[:m], ep[:m] = t_idx[i:i + m], ep_idx[i:i + m]
+        out = render(task, template, arrays, jp.asarray(t), jp.asarray(ep))
+        parts.append(jax.tree.map(lambda x, m=m: x[:m], out))
+    return jax.tree.map(lambda *xs: jp.concatenate(xs), *parts)
+
+
 def chunk_targets(arrays: dict, t: jax.Array, ep: jax.Array, horizon: int, phase: jax.Array):
     """Action chunks from (t, ep) on, masked past the episode's end and, for a per-phase policy
     (phase >= 0; the end-to-end one passes -1), past the end of the phase."""
@@ -78,58 +141,195 @@ def chunk_targets(arrays: dict, t: jax.Array, ep: jax.Array, horizon: int, phase
     return jp.clip(acts, -1.0, 1.0), ok.astype(jp.float32)
 
 
-def train_one(task: WrenchTask, demos: dict, which: int | str, flow: FlowConfig, steps: int,
-              batch: int, lr: float, seed: int, out_dir: Path) -> dict:
-    policy = make_policy(flow)
-    arrays, pairs = demo_arrays(demos, which)
-    if len(pairs) == 0:
-        raise ValueError(f"no demonstration steps for base policy {which!r}")
-    # Padded to a fixed length (all steps of all demos) so every policy has the same shapes.
-    n_pairs = jp.asarray(len(pairs), jp.int32)
-    pad = np.zeros((arrays["phase"].size, 2), np.int32)
-    pad[:len(pairs)] = pairs
-    pairs_dev = jp.asarray(pad)
-    phase_id = jp.asarray(-1 if which == E2E else which, jp.int32)
-    template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
-    key = jax.random.PRNGKey(seed)
-    first = pairs_dev[jp.arange(batch) % len(pairs)]
-    obs0 = jax.jit(render_batch, static_argnums=0)(task, template, arrays, first[:, 0], first[:, 1])
-    params = jax.jit(policy.init)(key, obs0)
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(optax.cosine_decay_schedule(lr, steps)))
-    opt_state = opt.init(params)
+def norm_stats(actions: np.ndarray, proprio: np.ndarray) -> dict:
+    """Per-dimension mean/std (std floored: the binary gripper flag and near-constant dims)."""
+    def ms(x):
+        return jp.asarray(x.mean(0), jp.float32), jp.asarray(np.maximum(x.std(0), 1e-2), jp.float32)
 
-    # Demo arrays are arguments, not closed-over constants: the four policies share one program.
+    am, asd = ms(actions)
+    pm, psd = ms(proprio)
+    return {"action_mean": am, "action_std": asd, "proprio_mean": pm, "proprio_std": psd}
+
+
+def random_shift(img: jax.Array, key: jax.Array, shift: jax.Array, pad: int) -> jax.Array:
+    """DrQ-style augmentation: edge-pad by `pad` and crop back at an offset in [-shift, shift]
+    (per image; shift = 0 is the identity). img [B, H, W, C]."""
+    if pad == 0:
+        return img
+    b, h, w, c = img.shape
+    padded = jp.pad(img, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    off = jax.random.randint(key, (b, 2), pad - shift, pad + shift + 1)
+
+    def crop(x, o):
+        return jax.lax.dynamic_slice(x, (o[0], o[1], 0), (h, w, c))
+
+    return jax.vmap(crop)(padded, off)
+
+
+def _schedule(recipe: Recipe, steps: int):
+    if recipe.warmup > 0:
+        return optax.warmup_cosine_decay_schedule(0.0, recipe.lr, min(recipe.warmup, steps - 1) or 1,
+                                                  max(steps, 2))
+    return optax.cosine_decay_schedule(recipe.lr, steps)
+
+
+@dataclasses.dataclass
+class Group:
+    """G policies trained side by side: per-group phase id, sample indices into the frame
+    table, and recipe values that may differ per group (ema, shift, normalize)."""
+
+    names: list[str]
+    phase_ids: np.ndarray  # [G] int: 0..2, or -1 for end-to-end
+    rows: list[np.ndarray]  # per group: frame-table rows it samples from
+    recipes: list[Recipe]
+
+
+def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group: Group, seed: int,
+                chunk: int = 250, on_chunk=None) -> tuple[list[Any], list[dict], Any]:
+    """Train the group's policies; returns each policy's saved variables (EMA weights + its
+    normalisation), its metrics, and the raw final weights ([G, ...]). `table` = {"t", "ep"}:
+    [N] of the frame rows; `frames` = prerender's output for them (or any images + proprio)."""
+    policy = make_policy(flow)
+    G = len(group.names)
+    base = group.recipes[0]
+    for r in group.recipes:
+        if (r.steps, r.batch, r.lr, r.warmup) != (base.steps, base.batch, base.lr, base.warmup):
+            raise ValueError("a group shares steps, batch, lr and warm-up; ema/shift/normalize may differ")
+    batch, chunk = base.batch, max(1, min(chunk, base.steps))
+    n_chunks = -(-base.steps // chunk)
+    steps = n_chunks * chunk  # rounded up to whole compiled chunks
+    pad = max(r.shift for r in group.recipes)
+
+    n_rows = np.array([len(r) for r in group.rows], np.int32)
+    if (n_rows == 0).any():
+        raise ValueError(f"no demonstration steps for base policy {group.names[int(np.argmin(n_rows))]!r}")
+    rows = np.zeros((G, int(n_rows.max())), np.int32)
+    for g, r in enumerate(group.rows):
+        rows[g, :len(r)] = r
+    t_tab, ep_tab = np.asarray(table["t"]), np.asarray(table["ep"])
+    norms = []
+    for g, r in enumerate(group.rows):
+        if group.recipes[g].normalize:
+            acts = np.asarray(arrays["action"])[t_tab[r], ep_tab[r]].clip(-1, 1)
+            norms.append(norm_stats(acts, np.asarray(frames["proprio"])[r]))
+        else:
+            norms.append(identity_norm(flow.action_dim))
+    stack = lambda xs: jax.tree.map(lambda *a: jp.stack(a), *xs)  # noqa: E731
+    norm = stack(norms)
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), G)
+    obs0 = {"third": frames["third"][:1], "wrist": frames["wrist"][:1], "proprio": frames["proprio"][:1]}
+    params = jax.vmap(lambda k: policy.init(k, obs0)["params"])(keys)
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(_schedule(base, steps)))
+    opt_state = jax.vmap(opt.init)(params)
+    ema_decay = jp.asarray([r.ema for r in group.recipes], jp.float32)
+    shifts = jp.asarray([r.shift for r in group.recipes], jp.int32)
+    state = (params, opt_state, params, jp.zeros((), jp.int32), keys)
+    consts = (jp.asarray(rows), jp.asarray(n_rows), jp.asarray(group.phase_ids, jp.int32), norm,
+              ema_decay, shifts)
+    tab = {"t": jp.asarray(t_tab), "ep": jp.asarray(ep_tab)}
+
+    def loss_one(p, nrm, key, rows_g, n_g, phase_g, shift_g, frames, arrays, tab):
+        k_i, k_a, k_b, k_l = jax.random.split(key, 4)
+        sel = rows_g[jax.random.randint(k_i, (batch,), 0, n_g)]
+        obs = {"third": random_shift(frames["third"][sel], k_a, shift_g, pad),
+               "wrist": random_shift(frames["wrist"][sel], k_b, shift_g, pad),
+               "proprio": frames["proprio"][sel]}
+        acts, mask = chunk_targets(arrays, tab["t"][sel], tab["ep"][sel], flow.horizon, phase_g)
+        return policy.loss({"params": p, "norm": nrm}, obs, acts, mask, k_l)
+
+    # Frames, demo arrays and the table are arguments (not closure constants): one program for
+    # any demo set of the same shapes.
     @jax.jit
-    def step(params, opt_state, key, arrays, pairs_dev, n_pairs, phase_id, template):
-        k_idx, k_loss = jax.random.split(key)
-        sel = pairs_dev[jax.random.randint(k_idx, (batch,), 0, n_pairs)]
-        obs = render_batch(task, template, arrays, sel[:, 0], sel[:, 1])
-        acts, mask = chunk_targets(arrays, sel[:, 0], sel[:, 1], flow.horizon, phase_id)
-        loss, grads = jax.value_and_grad(policy.loss)(params, obs, acts, mask, k_loss)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss
+    def run_chunk(state, consts, frames, arrays, tab):
+        rows_d, n_d, ph_d, nrm, decay, sh = consts
+
+        def body(state, _):
+            params, opt_state, ema, i, keys = state
+            split = jax.vmap(lambda k: jax.random.split(k))(keys)
+            keys, k_step = split[:, 0], split[:, 1]
+            loss, grads = jax.vmap(jax.value_and_grad(loss_one),
+                                   in_axes=(0, 0, 0, 0, 0, 0, 0, None, None, None))(
+                params, nrm, k_step, rows_d, n_d, ph_d, sh, frames, arrays, tab)
+            updates, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            d = jp.minimum(decay, (1.0 + i) / (10.0 + i))  # EMA warm-up, as in Diffusion Policy
+            ema = jax.tree.map(lambda e, p: d.reshape((-1,) + (1,) * (p.ndim - 1)) * e
+                               + (1 - d.reshape((-1,) + (1,) * (p.ndim - 1))) * p, ema, params)
+            return (params, opt_state, ema, i + 1, keys), loss
+
+        return jax.lax.scan(body, state, None, length=chunk)
 
     losses, t0 = [], time.time()
-    bar = tqdm(range(steps), desc=f"train-base {which}", unit="step")
-    for i in bar:
-        key, k = jax.random.split(key)
-        params, opt_state, loss = step(params, opt_state, k, arrays, pairs_dev, n_pairs, phase_id, template)
-        if i % 50 == 0 or i == steps - 1:
-            losses.append((i, float(loss)))
-            bar.set_postfix(loss=f"{float(loss):.4f}")
-    checkpoints.save(out_dir / "params", params)
-    metrics = {"policy": str(which), "steps": steps, "batch": batch, "samples": int(len(pairs)),
-               "final_loss": losses[-1][1], "wall_time_s": time.time() - t0}
-    (out_dir / "loss.csv").write_text("step,loss\n" + "".join(f"{s},{v}\n" for s, v in losses))
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return metrics
+    bar = tqdm(range(n_chunks), desc=f"train-base {'+'.join(group.names)}", unit=f"x{chunk} steps")
+    for c in bar:
+        state, loss = run_chunk(state, consts, frames, arrays, tab)
+        lc = np.asarray(loss)  # [chunk, G]
+        losses.append(((c + 1) * chunk, lc.mean(0)))
+        bar.set_postfix(loss=" ".join(f"{v:.3f}" for v in lc[-1]))
+        if on_chunk is not None:
+            on_chunk(c, time.time() - t0)
+    wall = time.time() - t0
+    raw, _, ema, _, _ = state
+    saved, metrics = [], []
+    for g, name in enumerate(group.names):
+        take = lambda x, g=g: x[g]  # noqa: E731
+        saved.append({"params": jax.tree.map(take, ema), "norm": jax.tree.map(take, norm)})
+        metrics.append({"policy": name, "steps": steps, "batch": batch, "samples": int(n_rows[g]),
+                        "recipe": dataclasses.asdict(group.recipes[g]),
+                        "final_loss": float(losses[-1][1][g]), "wall_time_s": wall, "group_size": G,
+                        "loss_curve": [(s, float(v[g])) for s, v in losses]})
+    return saved, metrics, raw
 
 
-def load_policy(task: WrenchTask, flow: FlowConfig, path: Path):
-    """(policy, params) of a trained base, restored onto the structure of a fresh init."""
+def frame_table(demos: dict[str, np.ndarray], policies=POLICIES) -> tuple[dict, list[np.ndarray]]:
+    """The (t, episode) steps any of `policies` trains on, once each, and each policy's rows."""
+    masks = [policy_mask(demos, w) for w in policies]
+    union = np.logical_or.reduce(masks)
+    t_idx, ep_idx = np.nonzero(union)
+    row_of = np.full(union.shape, -1, np.int64)
+    row_of[t_idx, ep_idx] = np.arange(len(t_idx))
+    rows = [row_of[m].astype(np.int32) for m in masks]
+    return {"t": t_idx.astype(np.int32), "ep": ep_idx.astype(np.int32)}, rows
+
+
+def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> dict:
+    """All four base policies (phases 1-3 and end-to-end) as one group; each saved under
+    out_dir/<name>/ (params = EMA weights + normalisation, params_raw = the weights without
+    EMA, loss.csv, metrics.json)."""
+    t0 = time.time()
+    flow, recipe = flow_config(cfg), Recipe.from_config(cfg.base)
+    arrays = demo_arrays(demos)
+    table, rows = frame_table(demos)
+    frames = prerender(task, arrays, table["t"], table["ep"])
+    jax.block_until_ready(frames)
+    t_render = time.time() - t0
+    group = Group(names=[policy_name(w) for w in POLICIES],
+                  phase_ids=np.array([-1 if w == E2E else w for w in POLICIES]), rows=rows,
+                  recipes=[recipe] * len(POLICIES))
+    saved, metrics, raw = train_group(flow, arrays, table, frames, group, int(cfg.seed))
+    out = {"frames": int(len(table["t"])), "render_s": t_render, "policies": {}}
+    for g, (name, params, m) in enumerate(zip(group.names, saved, metrics, strict=True)):
+        d = out_dir / name
+        d.mkdir(parents=True, exist_ok=True)
+        checkpoints.save(d / "params", params)
+        # The raw (non-EMA) weights too: `ablate-base` measures what the EMA bought from them.
+        checkpoints.save(d / "params_raw", {"params": jax.tree.map(lambda x, g=g: x[g], raw),
+                                            "norm": params["norm"]})
+        curve = m.pop("loss_curve")
+        (d / "loss.csv").write_text("step,loss\n" + "".join(f"{s},{v}\n" for s, v in curve))
+        (d / "metrics.json").write_text(json.dumps(m, indent=2))
+        out["policies"][name] = m
+    out["wall_time_s"] = time.time() - t0
+    (out_dir / "metrics.json").write_text(json.dumps(out, indent=2))
+    return out
+
+
+def load_policy(task: WrenchTask, flow: FlowConfig, path: Path, which: str = "params"):
+    """(policy, variables) of a trained base, restored onto the structure of a fresh init
+    (`which="params_raw"`: its weights without EMA)."""
     policy = make_policy(flow)
     hw = (1, task.camera_config.height, task.camera_config.width, 3)
     obs = {"third": jp.zeros(hw, jp.uint8), "wrist": jp.zeros(hw, jp.uint8), "proprio": jp.zeros((1, 8))}
     like = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
-    return policy, checkpoints.load(path / "params", like)
-
+    return policy, checkpoints.load(path / which, like)

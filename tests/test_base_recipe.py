@@ -1,0 +1,105 @@
+"""The base-policy recipe (frx.stages.train_base): it fits, it augments only in training, and the
+weights it saves and loads are the EMA ones."""
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from frx import checkpoints
+from frx.policies.flow import FlowConfig
+from frx.stages import train_base as tb
+
+H, W, T, E = 16, 16, 4, 16
+FLOW = FlowConfig(horizon=4, hidden=64, depth=2, steps=8)
+
+
+def _synthetic():
+    """Each episode shows a bright square whose position sets every action: a = (x, y, t/T, ...)
+    in [-1, 1]. A policy must read the square's position from the image to act."""
+    rng = np.random.default_rng(0)
+    pos = rng.integers(2, 12, (E, 2))
+    img = np.zeros((E, H, W, 3), np.uint8)
+    for e, (y, x) in enumerate(pos):
+        img[e, y:y + 3, x:x + 3] = 255
+    xy = (pos - 7) / 5.0  # in [-1, 1]
+    act = np.zeros((T, E, 7), np.float32)
+    act[:, :, 0], act[:, :, 1] = xy[None, :, 1], xy[None, :, 0]
+    act[:, :, 2] = (np.arange(T) / T)[:, None]
+    arrays = {"action": jp.asarray(act), "phase": jp.zeros((T, E), jp.int32), "valid": jp.ones((T, E), bool)}
+    t_idx, ep_idx = np.nonzero(np.ones((T, E), bool))
+    frames = {"third": jp.asarray(img[ep_idx]), "wrist": jp.asarray(img[ep_idx]),
+              "proprio": jp.asarray(np.stack([t_idx / T] * 8, 1).astype(np.float32))}
+    table = {"t": t_idx.astype(np.int32), "ep": ep_idx.astype(np.int32)}
+    return arrays, table, frames, act
+
+
+def _group(recipes, n):
+    return tb.Group([f"g{i}" for i in range(len(recipes))], np.zeros(len(recipes), int),
+                    [np.arange(n, dtype=np.int32)] * len(recipes), list(recipes))
+
+
+def test_recipe_fits_a_synthetic_image_to_chunk_task():
+    arrays, table, frames, act = _synthetic()
+    r = tb.Recipe(steps=400, batch=32, lr=1e-3, warmup=50, ema=0.99, shift=1, normalize=True)
+    saved, metrics, _ = tb.train_group(FLOW, arrays, table, frames, _group([r], len(table["t"])), seed=0,
+                                       chunk=200)
+    first_loss = metrics[0]["loss_curve"][0][1]
+    assert metrics[0]["final_loss"] < 0.5 * first_loss, metrics[0]["loss_curve"]
+    # Sampled chunks (EMA weights, no augmentation) put the square's position into the action.
+    pol = tb.make_policy(FLOW)
+    first = np.arange(0, len(table["t"]), T)  # t = 0 of every episode
+    obs = {k: v[first] for k, v in frames.items()}
+    chunk = np.asarray(pol.sample_chunk(saved[0], obs, jax.random.PRNGKey(1)))
+    err = np.abs(chunk[:, 0, :2] - act[0, table["ep"][first], :2])
+    assert np.median(err) < 0.1, np.median(err)  # squares are 0.2 apart in action units
+
+
+def test_random_shift_is_training_only_and_identity_at_zero():
+    img = jp.asarray(np.random.default_rng(1).integers(0, 255, (6, H, W, 3), np.uint8))
+    key = jax.random.PRNGKey(0)
+    np.testing.assert_array_equal(tb.random_shift(img, key, jp.asarray(0), 2), img)
+    moved = np.asarray(tb.random_shift(img, key, jp.asarray(2), 2))
+    assert (moved != np.asarray(img)).any(axis=(1, 2, 3)).mean() > 0.5
+    # Sampling never augments: the same observation and key give the same chunk every time,
+    # and it is the chunk of the un-shifted image.
+    arrays, table, frames, _ = _synthetic()
+    pol = tb.make_policy(FLOW)
+    params = pol.init(jax.random.PRNGKey(0), {k: v[:1] for k, v in frames.items()})
+    obs = {k: v[:4] for k, v in frames.items()}
+    a = np.asarray(pol.sample_chunk(params, obs, key))
+    b = np.asarray(pol.sample_chunk(params, obs, key))
+    np.testing.assert_array_equal(a, b)
+    shifted = dict(obs, third=tb.random_shift(obs["third"], key, jp.asarray(2), 2))
+    assert not np.allclose(np.asarray(pol.sample_chunk(params, shifted, key)), a)
+
+
+def test_ema_weights_are_saved_and_loaded(tmp_path):
+    arrays, table, frames, _ = _synthetic()
+    n = len(table["t"])
+    raw_r = tb.Recipe(steps=40, batch=16, lr=1e-3, ema=0.0)
+    ema_r = tb.Recipe(steps=40, batch=16, lr=1e-3, ema=0.9)
+    saved, _, raw = tb.train_group(FLOW, arrays, table, frames, _group([raw_r, ema_r], n), seed=0, chunk=20)
+    leaves = lambda t: jax.tree.leaves(t)  # noqa: E731
+    # ema = 0 saves the raw weights; ema > 0 saves something else (the average).
+    for s, r in zip(leaves(saved[0]["params"]), leaves(jax.tree.map(lambda x: x[0], raw)), strict=True):
+        np.testing.assert_array_equal(s, r)
+    diff = [float(jp.abs(s - r).max()) for s, r in
+            zip(leaves(saved[1]["params"]), leaves(jax.tree.map(lambda x: x[1], raw)), strict=True)]
+    assert max(diff) > 1e-4, max(diff)
+    # What is loaded is exactly what was saved (EMA weights and the normalisation statistics).
+    checkpoints.save(tmp_path / "params", saved[1])
+    one = {k: v[:1] for k, v in frames.items()}
+    like = jax.eval_shape(tb.make_policy(FLOW).init, jax.random.PRNGKey(0), one)
+    back = checkpoints.load(tmp_path / "params", like)
+    for s, r in zip(leaves(saved[1]), leaves(back), strict=True):
+        np.testing.assert_array_equal(np.asarray(s), np.asarray(r))
+
+
+def test_normalisation_statistics_come_from_the_data():
+    arrays, table, frames, act = _synthetic()
+    r = tb.Recipe(steps=2, batch=8, normalize=True)
+    saved, _, _ = tb.train_group(FLOW, arrays, table, frames, _group([r], len(table["t"])), seed=0, chunk=2)
+    flat = act[table["t"], table["ep"]]
+    np.testing.assert_allclose(np.asarray(saved[0]["norm"]["action_mean"]), flat.mean(0), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(saved[0]["norm"]["action_std"]), np.maximum(flat.std(0), 1e-2),
+                               atol=1e-5)
