@@ -55,7 +55,7 @@ CHILD = textwrap.dedent('''
         sys.exit(0)
     from frx.sim.render import CameraConfig
     from frx.sim.wrench_task import TaskConfig, WrenchTask
-    task = WrenchTask(TaskConfig(horizons=(80, 60, 60)), CameraConfig(height=16, width=16))
+    task = WrenchTask(TaskConfig(horizons=(60, 80, 80)), CameraConfig(height=16, width=16))
     step = jax.jit(task.batched.step_batch)
     s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(3), 4))
     act = jax.random.uniform(jax.random.PRNGKey(4), (4, 7), minval=-0.3, maxval=0.3)

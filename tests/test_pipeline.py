@@ -51,12 +51,26 @@ def test_collect_demos(run_dir):
     # 3/3 rotate measured at smoke horizons; ~94% full over 64 episodes at full horizons).
     assert m["episodes"] == 4 and m["grasp"] >= 0.75 and m["full"] >= 0.5, m
     with np.load(out / "demos.npz") as z:
-        assert z["action"].shape == (200, 4, 7) and np.isfinite(z["action"]).all()
-        assert z["done"].shape == (200, 4)
+        assert z["action"].shape == (220, 4, 7) and np.isfinite(z["action"]).all()
+        assert z["done"].shape == (220, 4)
     for bank in ("start_grasp.npz", "start_insert.npz", "start_rotate.npz"):
         with np.load(out / bank) as z:
             assert z["variant"].shape[0] >= 1  # the expert got through at least once
     assert "scale_name: smoke" in (out / "config.yaml").read_text()
+    # Held-out expert episodes (disjoint reset keys) give evaluation its own oracle starts: no
+    # evaluation start is a training start, and evaluate reads them.
+    assert m["heldout"]["episodes"] == 2, m["heldout"]
+    for name in ("grasp", "insert", "rotate"):
+        with np.load(out / f"start_{name}.npz") as a, np.load(out / f"eval_{name}.npz") as b:
+            train, held = a["data.qpos"], b["data.qpos"]
+        if name == "grasp":
+            assert len(held) == 2
+        if len(held):
+            gap = np.abs(held[:, None, :] - train[None, :, :]).max(-1)
+            assert gap.min() > 1e-4, (name, gap.min())
+    from frx.stages.evaluate import eval_bank_prefix
+
+    assert eval_bank_prefix(run_dir) == "eval"
 
 
 def test_train_base(run_dir):

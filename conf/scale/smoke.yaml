@@ -5,9 +5,10 @@ demos:
   episodes: 4
   heldout: 2
   batch: 6
-# Shorter phases and tiny frames: the expert still finishes (it needs ~50/30/40 steps).
+# Shorter phases and tiny frames: the expert still finishes (it took 38 / 47-63 / 61-62 steps
+# on this CPU in session 9, when [80, 60, 60] left every ROTATE unfinished).
 task:
-  horizons: [80, 60, 60]
+  horizons: [60, 80, 80]
 camera:
   height: 16
   width: 16
