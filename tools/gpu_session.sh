@@ -19,7 +19,8 @@ DEADLINE=${DEADLINE:-570}
 START=$(date +%s)
 mkdir -p "$OUT" "$DEV" "$RUN" "$DEV/res"
 # A machine taken back mid-session loses the run dir: every pack also sends home state.tar.gz (the
-# run dir less the demo dataset, PPO checkpoints and kept eval terminals, with the .done marks) as
+# run dir less the demo dataset, PPO checkpoints, kept eval terminals and the bases' raw (non-EMA)
+# weights, with the .done marks) as
 # state.tar.gz.part-a, -b, ... Those parts carried back in .device/seed/ seed a fresh machine's
 # run dir, so the finished stages (demos' start banks, bases, residual params) need not run again.
 if ls "$DEV"/seed/state.tar.gz.part-* > /dev/null 2>&1 && [ ! -f "$RUN/.done-demos" ]; then
@@ -41,7 +42,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -)
   # $OUT files come back only up to 16 MiB each (8 files): the state goes in 15 MB parts.
   rm -f "$OUT"/state.tar.gz.part-*
-  (cd "$DEV" && tar -czf - --exclude=demos.npz --exclude=ckpt --exclude=terminals run \
+  (cd "$DEV" && tar -czf - --exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw run \
     | split -b 15000000 -a 1 - "$OUT/state.tar.gz.part-"); }
 step() {
   local name=$1; shift
