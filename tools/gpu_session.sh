@@ -8,7 +8,8 @@
 # the expert success measurement), base, ablate (base-recipe variants), base-rows (the base rows
 # from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
 # (the three at once, grouped), backward
-# (Algorithm 1), eval, eval-all, coupling. RES_ARGS / EVAL_ARGS add overrides to those stages. SCALE (default paper) and DEADLINE (seconds for the whole call,
+# (Algorithm 1), eval, eval-all, coupling. DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
+# to those stages (EVAL_ARGS to base-rows too). SCALE (default paper) and DEADLINE (seconds for the whole call,
 # default 570) are read from the environment.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}
@@ -75,13 +76,13 @@ for s in "$@"; do
              step "bench-policy-$pb-g$pg" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" \
                bench.render_only=true bench.policy_batch="$pb" bench.policy_groups="$pg" \
                --json "$DEV/res/bench_policy_${pb}_g$pg.json" || break 2; done; done ;;
-    demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
+    demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ${DEMO_ARGS:-} ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ;;
     # ablate: base-recipe variants (ablate.variants) side by side, rolled out from training starts.
     ablate) step ablate "${cli[@]}" ablate-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ${ABLATE_ARGS:-} ;;
     # base-rows: issue 16's measurement, the base rows alone from held-out oracle starts.
     base-rows) step base-rows "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" \
-             "eval.granularities=${BASE_ROWS:-[grasp,insert,rotate,full]}" ;;
+             "eval.granularities=${BASE_ROWS:-[grasp,insert,rotate,full]}" ${EVAL_ARGS:-} ;;
     # resw: train the residual of the base's weakest phase (lowest oracle-start success in the
     # last eval's base_chained row), the phase issue 3's ">= 20 points" target is about.
     resw) k=$(python3 -c "import json; s=json.load(open('$RUN/eval/metrics.json'))['success']['base_chained']; \
