@@ -20,7 +20,8 @@ arrays = {"action": jp.asarray(rng.uniform(-1, 1, (T, E, 7)).astype(np.float32))
           "phase": jp.zeros((T, E), jp.int32), "valid": jp.ones((T, E), bool)}
 table = {"t": rng.integers(0, T, N).astype(np.int32), "ep": rng.integers(0, E, N).astype(np.int32)}
 recipe = tb.Recipe(steps=1000, batch=BATCH, warmup=100, ema=0.999, shift=4, normalize=True)
-group = tb.Group([f"g{i}" for i in range(G)], np.zeros(G, int), [np.arange(N, dtype=np.int32)] * G, [recipe] * G)
+group = tb.Group([f"g{i}" for i in range(G)], np.zeros(G, int), [np.arange(N, dtype=np.int32)] * G,
+                 [recipe] * G)
 marks = []
 t0 = time.time()
 tb.train_group(FlowConfig(), arrays, table, frames, group, 0, chunk=250,
