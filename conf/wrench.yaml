@@ -53,6 +53,8 @@ base:             # flow-matching chunk policy (the pi0 stand-in)
 
 ablate:           # `frx ablate-base`: recipe variants (overrides of base.*) beside the trained base
   episodes: 512   # rollouts per variant and phase, from the training oracle starts
+  phases: [1, 2, 3]     # the phases whose policies are ablated
+  include_base: true    # rows of the trained base (recipe) and of its raw weights (no_ema)
   variants:       # the trained base and its no-EMA weights are always rows (no training needed)
     no_shift: {shift: 0}
     no_normalize: {normalize: false}

@@ -276,8 +276,9 @@ def ablate_base(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG) -
     demos_path = run_dir / "demos" / "demos.npz"
     _need(demos_path, "collect-demos", run_dir)
     variants = OmegaConf.to_container(cfg.ablate.variants, resolve=True)
+    phases = tuple(int(p) - 1 for p in cfg.ablate.phases)
     out = stage.run(make_task(cfg), state_io.load(demos_path), run_dir, cfg, variants,
-                    int(cfg.ablate.episodes), run_dir / "ablate_base")
+                    int(cfg.ablate.episodes), run_dir / "ablate_base", phases, bool(cfg.ablate.include_base))
     typer.echo((run_dir / "ablate_base" / "ablation.md").read_text())
     typer.echo(f"ablate-base: trained in {out['train_s']:.1f}s, {out['wall_time_s']:.1f}s in all")
 

@@ -32,70 +32,80 @@ def variant_recipes(base: tb.Recipe, variants: dict) -> dict[str, tb.Recipe]:
     return {name: dataclasses.replace(base, **dict(over or {})) for name, over in variants.items()}
 
 
-def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.Recipe], seed: int):
-    """{variant: [3 per-phase variables]}, {variant: [3 final losses]}, training seconds."""
+def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.Recipe], seed: int,
+                    phases: tuple[int, ...]):
+    """{variant: {phase: variables}}, {variant: {phase: final loss}}, training seconds."""
     arrays = tb.demo_arrays(demos)
-    table, rows = tb.frame_table(demos, policies=(0, 1, 2))
+    table, rows = tb.frame_table(demos, policies=phases)
     frames = tb.prerender(task, arrays, table["t"], table["ep"])
     shared = lambda r: (r.steps, r.batch, r.lr, r.warmup)  # noqa: E731
     params, losses, t0 = {}, {}, time.time()
+    P = len(phases)
     for key in dict.fromkeys(shared(r) for r in recipes.values()):
         names = [v for v, r in recipes.items() if shared(r) == key]
-        group = tb.Group([f"{v}/phase_{k + 1}" for v in names for k in range(3)],
-                         np.array([k for _ in names for k in range(3)]),
-                         [rows[k] for _ in names for k in range(3)],
-                         [recipes[v] for v in names for _ in range(3)])
+        group = tb.Group([f"{v}/phase_{k + 1}" for v in names for k in phases],
+                         np.array([k for _ in names for k in phases]),
+                         [rows[i] for _ in names for i in range(P)],
+                         [recipes[v] for v in names for _ in phases])
         saved, metrics, _ = tb.train_group(flow, arrays, table, frames, group, seed)
         for i, v in enumerate(names):
-            params[v] = saved[3 * i:3 * i + 3]
-            losses[v] = [metrics[3 * i + k]["final_loss"] for k in range(3)]
+            params[v] = {k: saved[P * i + j] for j, k in enumerate(phases)}
+            losses[v] = {k: metrics[P * i + j]["final_loss"] for j, k in enumerate(phases)}
     return params, losses, time.time() - t0
 
 
 def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episodes: int,
-        out_dir: Path) -> dict:
+        out_dir: Path, phases: tuple[int, ...] = (0, 1, 2), include_base: bool = True) -> dict:
+    """`phases` (0-based) narrows the ablation (a CPU ranking run trains GRASP only);
+    `include_base` adds the trained base's rows (recipe and no_ema) from run_dir/base."""
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     flow = tb.flow_config(cfg)
     recipe = tb.Recipe.from_config(cfg.base)
     policy = tb.make_policy(flow)
     rows: dict[str, dict] = {}
-    dirs = [run_dir / "base" / f"phase_{k + 1}" for k in range(3)]
-    base_losses = [json.loads((d / "metrics.json").read_text())["final_loss"] for d in dirs]
-    for which, name in (("params", "recipe"), ("params_raw", "no_ema")):
-        rows[name] = {"params": [tb.load_policy(task, flow, d, which)[1] for d in dirs],
-                      "overrides": {} if name == "recipe" else {"ema": 0.0}, "losses": base_losses}
+    if include_base:
+        dirs = {k: run_dir / "base" / f"phase_{k + 1}" for k in phases}
+        base_losses = {k: json.loads((d / "metrics.json").read_text())["final_loss"] for k, d in dirs.items()}
+        for which, name in (("params", "recipe"), ("params_raw", "no_ema")):
+            rows[name] = {"params": {k: tb.load_policy(task, flow, d, which)[1] for k, d in dirs.items()},
+                          "overrides": {} if name == "recipe" else {"ema": 0.0}, "losses": base_losses}
     recipes = variant_recipes(recipe, variants)
-    trained, losses, t_train = ({}, {}, 0.0)
     if recipes:
-        trained, losses, t_train = _train_variants(flow, demos, task, recipes, int(cfg.seed))
-    for v in recipes:
-        rows[v] = {"params": trained[v], "overrides": dict(variants[v] or {}), "losses": losses[v]}
+        trained, losses, t_train = _train_variants(flow, demos, task, recipes, int(cfg.seed), phases)
+        for v in recipes:
+            rows[v] = {"params": trained[v], "overrides": dict(variants[v] or {}), "losses": losses[v]}
+    else:
+        t_train = 0.0
 
     net = ev.residual_net(tuple(cfg.residual.lstm), tuple(cfg.residual.mlp))
     rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
     d = run_dir / "demos"
     banks = {GRASP: state_io.load(d / "start_grasp.npz"), INSERT: state_io.load(d / "start_insert.npz"),
              ROTATE: state_io.load(d / "start_rotate.npz")}
+    grans = [PHASES[k] for k in phases]
     results = {}
     for v, row in rows.items():
-        bases = list(row["params"])
+        # Phases outside the ablation get any trained policy of the right structure: their
+        # rollouts are never run (each granularity here is one phase).
+        some = next(iter(row["params"].values()))
+        bases = [row["params"].get(k, some) for k in range(3)]
         method = chained(bases + [bases[0]], None, task, net)
-        r = ev.evaluate(task, rollout, method, banks, list(PHASES), episodes, 1,
-                        key_offset=SELECTION_KEY_OFFSET)
-        results[v] = {g: r[g][0] for g in PHASES}
-        results[v]["final_loss"] = row["losses"]
-        print(f"ablate-base {v}: " + ", ".join(f"{g} {100 * results[v][g]:.1f}%" for g in PHASES), flush=True)
+        r = ev.evaluate(task, rollout, method, banks, grans, episodes, 1, key_offset=SELECTION_KEY_OFFSET)
+        results[v] = {g: r[g][0] for g in grans}
+        results[v]["final_loss"] = [row["losses"][k] for k in phases]
+        print(f"ablate-base {v}: " + ", ".join(f"{g} {100 * results[v][g]:.1f}%" for g in grans), flush=True)
     out = {"episodes": episodes, "split": "training starts (start_*.npz), training-side keys",
-           "recipe": dataclasses.asdict(recipe),
+           "recipe": dataclasses.asdict(recipe), "phases": [PHASES[k] for k in phases],
            "overrides": {v: row["overrides"] for v, row in rows.items()}, "success": results,
            "train_s": t_train, "wall_time_s": time.time() - t0}
     (out_dir / "ablation.json").write_text(json.dumps(out, indent=2))
-    lines = ["| variant | overrides of the recipe | GRASP | INSERT | ROTATE | final losses |",
-             "|---|---|---|---|---|---|"]
+    cols = " | ".join(g.upper() for g in grans)
+    lines = [f"| variant | overrides of the recipe | {cols} | final losses |",
+             "|---|---|" + "---|" * len(grans) + "---|"]
     for v, r in results.items():
         over = ", ".join(f"{k}={val}" for k, val in rows[v]["overrides"].items()) or "(the trained base)"
-        rates = " | ".join(f"{100 * r[g]:.1f}%" for g in PHASES)
+        rates = " | ".join(f"{100 * r[g]:.1f}%" for g in grans)
         lines.append(f"| {v} | {over} | {rates} | {' / '.join(f'{x:.3f}' for x in r['final_loss'])} |")
     (out_dir / "ablation.md").write_text("\n".join(lines) + f"\n\n{episodes} episodes per cell, training "
                                          "oracle starts and keys.\n")
