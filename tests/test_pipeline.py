@@ -79,6 +79,21 @@ def test_train_base(run_dir):
         m = json.loads((run_dir / "base" / name / "metrics.json").read_text())
         assert m["samples"] > 0 and np.isfinite(m["final_loss"])
         assert (run_dir / "base" / name / "params").is_dir()
+        assert (run_dir / "base" / name / "params_raw").is_dir()  # the no-EMA weights
+        assert m["recipe"]["ema"] > 0 and m["group_size"] == 4  # the four trained as one group
+    top = json.loads((run_dir / "base" / "metrics.json").read_text())
+    assert top["frames"] > 0 and set(top["policies"]) == {"phase_1", "phase_2", "phase_3", "e2e"}
+
+
+def test_ablate_base_rows_come_from_training_starts(run_dir):
+    # The trained base's rows alone (no variant to train): the recipe and its raw weights.
+    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants={}")
+    a = json.loads((run_dir / "ablate_base" / "ablation.json").read_text())
+    assert set(a["success"]) == {"recipe", "no_ema"} and a["phases"] == ["grasp", "insert", "rotate"]
+    assert a["split"].startswith("training starts")
+    for row in a["success"].values():
+        assert all(0.0 <= row[g] <= 1.0 for g in a["phases"]) and len(row["final_loss"]) == 3
+    assert "| no_ema | ema=0.0 |" in (run_dir / "ablate_base" / "ablation.md").read_text()
 
 
 def test_train_residual(run_dir):
