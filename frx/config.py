@@ -1,4 +1,7 @@
-"""Hydra composition and validation: every stage gets a checked, resolved config."""
+"""Hydra composition and validation: every stage gets a checked, resolved config.
+
+Types and single-key ranges come from the schema (frx/schema.py); this module turns Hydra's and
+OmegaConf's failures into one line each and holds the rules that relate several keys."""
 
 from __future__ import annotations
 
@@ -8,31 +11,82 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 
+from frx import schema
+
 # Table II's columns; the evaluate stage defines what each one means.
 GRANULARITIES = ("grasp", "insert", "rotate", "grasp_insert", "insert_rotate", "full")
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+# XLA indexes arrays with int32: a batch of images (B x H x W x 3 values) must stay below this.
+MAX_IMAGE_BATCH_VALUES = 2**31 - 1
 
 
 class ConfigError(ValueError):
     """A bad config value: reported as one line, exit code 2."""
 
 
+def known(group: str = "") -> list[str]:
+    """The configs (or, with group="scale", the scale presets) under conf/."""
+    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+
+
 def load(name: str, overrides: list[str]) -> DictConfig:
-    if not (CONF_DIR / f"{name}.yaml").exists():
-        known = sorted(p.stem for p in CONF_DIR.glob("*.yaml"))
-        raise ConfigError(f"unknown config '{name}'; known: {', '.join(known)}")
+    if name not in known():
+        raise ConfigError(f"unknown config '{name}'; known: {', '.join(known())}")
+    for o in overrides:
+        m = re.fullmatch(r"scale=(.*)", o)
+        if m and m.group(1) not in known("scale"):
+            raise ConfigError(f"unknown scale '{m.group(1)}'; known: {', '.join(known('scale'))}")
+    schema.register()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
         try:
             cfg = compose(config_name=name, overrides=overrides)
-        except Exception as e:  # hydra's override errors are long; keep the first line
-            first = str(e).splitlines()[0]
-            m = re.match(r"Could not override '([^']+)'", first)
-            if m:
-                first = (f"unknown config key '{m.group(1)}' (no such key in conf/{name}.yaml or its "
-                         "scale presets); check the spelling")
-            raise ConfigError(first) from None
+        except Exception as e:  # hydra's and omegaconf's errors are long: one line of what to fix
+            raise ConfigError(_explain(e, name, overrides)) from None
+    extra = sorted(set(_leaves(cfg)) - set(schema.fields()))
+    if extra:  # `+key=value` adds keys even to a typed config
+        raise ConfigError(_unknown_key(extra[0], name))
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    if missing:
+        raise ConfigError(f"{missing[0]} has no value: the scale preset conf/scale/"
+                          f"{cfg.get('scale_name', '?')}.yaml must set it (or give {missing[0]}=)")
+    check_bounds(cfg)
     validate(cfg)
     return cfg
+
+
+def _unknown_key(key: str, name: str) -> str:
+    return (f"unknown config key '{key}' (no such key in conf/{name}.yaml or its scale presets); "
+            "check the spelling")
+
+
+def _explain(e: Exception, name: str, overrides: list[str]) -> str:
+    first = (str(e).splitlines() or [type(e).__name__])[0]
+    m = re.match(r"Could not override '([^']+)'", first)
+    if m:
+        return _unknown_key(m.group(1), name)
+    cause = e.__cause__
+    key = getattr(cause, "full_key", None)
+    if key:  # a value OmegaConf could not convert to the key's type
+        key = re.sub(r"\[\d+\]$", "", key)
+        f = schema.fields().get(key)
+        given = next((o.split("=", 1)[1] for o in overrides if o.split("=", 1)[0].lstrip("+") == key), None)
+        if f is not None:
+            return f"{key}={given if given is not None else '?'} is invalid: allowed {schema.type_phrase(f)}"
+        inner = [k for k in schema.fields() if k.startswith(key + ".")]
+        if inner:
+            return f"{key} is a group of keys, not a value; set one of them, e.g. {inner[0]}=..."
+    return first
+
+
+def _leaves(cfg: DictConfig, prefix: str = "") -> list[str]:
+    out = []
+    for k in cfg:
+        v = cfg._get_node(k)
+        if isinstance(v, DictConfig):
+            out += _leaves(v, f"{prefix}{k}.")
+        else:
+            out.append(f"{prefix}{k}")
+    return out
 
 
 def _check(ok: bool, key: str, allowed: str, value) -> None:
@@ -40,35 +94,43 @@ def _check(ok: bool, key: str, allowed: str, value) -> None:
         raise ConfigError(f"{key}={value} is invalid: allowed {allowed}")
 
 
+def check_bounds(cfg: DictConfig) -> None:
+    """Every key's range as the schema declares it, in the schema's order."""
+    for key, f in schema.fields().items():
+        value = OmegaConf.select(cfg, key)
+        value = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+        bad = schema.violation(f, value)
+        _check(bad is None, key, bad or "", value)
+
+
 def validate(cfg: DictConfig) -> None:
-    _check(cfg.phase in (1, 2, 3), "phase", "1..3", cfg.phase)
-    _check(isinstance(cfg.seed, int) and cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
-    _check(cfg.camera.cast in ("auto", "dense", "loop"), "camera.cast", "auto, dense or loop",
-           cfg.camera.cast)
-    _check(cfg.camera.height >= 16 and cfg.camera.width >= 16, "camera.height/width", ">= 16",
-           f"{cfg.camera.height}x{cfg.camera.width}")
-    _check(cfg.demos.episodes > 0, "demos.episodes", "> 0", cfg.demos.episodes)
-    _check(cfg.demos.batch > 0, "demos.batch", "> 0", cfg.demos.batch)
-    _check(cfg.task.substeps > 0, "task.substeps", "> 0", cfg.task.substeps)
-    _check(len(cfg.task.horizons) == 3 and min(cfg.task.horizons) > 0, "task.horizons",
-           "three positive integers", list(cfg.task.horizons))
-    _check(0 < cfg.task.clearance < 0.002, "task.clearance", "(0, 0.002) m", cfg.task.clearance)
-    _check(cfg.camera.height % 8 == 0 and cfg.camera.width % 8 == 0, "camera.height/width",
-           "multiples of 8", f"{cfg.camera.height}x{cfg.camera.width}")
-    _check(cfg.reward in ("constant", "foresight"), "reward", "constant | foresight", cfg.reward)
-    _check(cfg.ppo.num_envs > 0 and cfg.ppo.minibatches > 0 and cfg.ppo.num_envs % cfg.ppo.minibatches == 0,
-           "ppo.minibatches", f"a divisor of ppo.num_envs={cfg.ppo.num_envs}", cfg.ppo.minibatches)
-    _check(0 < cfg.residual.alpha <= 1, "residual.alpha", "(0, 1]", cfg.residual.alpha)
-    _check(cfg.residual.checkpoint_every > 0, "residual.checkpoint_every", "> 0",
-           cfg.residual.checkpoint_every)
-    _check(cfg.eval.episodes > 0 and cfg.eval.seeds > 0, "eval.episodes/seeds", "> 0",
-           f"{cfg.eval.episodes}/{cfg.eval.seeds}")
+    """The rules that relate several keys (or a union type the schema cannot express)."""
+    h, w = cfg.camera.height, cfg.camera.width
+    _check(h >= 16 and w >= 16, "camera.height/width", ">= 16", f"{h}x{w}")
+    _check(h <= schema.MAX_SIDE and w <= schema.MAX_SIDE, "camera.height/width", f"<= {schema.MAX_SIDE}",
+           f"{h}x{w}")
+    _check(h % 8 == 0 and w % 8 == 0, "camera.height/width", "multiples of 8", f"{h}x{w}")
+    _check(len(cfg.task.horizons) == 3, "task.horizons", "three positive integers", list(cfg.task.horizons))
+    _check(len(cfg.task.across_flats) == 5, "task.across_flats", "five sizes (the scene's variants)",
+           list(cfg.task.across_flats))
+    _check(cfg.ppo.num_envs % cfg.ppo.minibatches == 0, "ppo.minibatches",
+           f"a divisor of ppo.num_envs={cfg.ppo.num_envs}", cfg.ppo.minibatches)
+    _check(cfg.foresight.token % cfg.foresight.heads == 0, "foresight.heads",
+           f"a divisor of foresight.token={cfg.foresight.token}", cfg.foresight.heads)
     g = cfg.eval.granularities
     g = [g] if isinstance(g, str) else list(g)
     _check(g == ["all"] or (g and set(g) <= set(GRANULARITIES)), "eval.granularities",
            f"all or a list from {list(GRANULARITIES)}", g)
-    _check(cfg.base.steps > 0 and cfg.base.batch > 0, "base.steps/batch", "> 0",
-           f"{cfg.base.steps}/{cfg.base.batch}")
+    # Every batch of envs or samples is rendered from both cameras in one program.
+    e = cfg.eval
+    f = cfg.foresight
+    for key, n in (("base.batch", cfg.base.batch), ("ppo.num_envs", cfg.ppo.num_envs),
+                   ("foresight.batch", f.batch), ("foresight.label_batch", f.label_batch),
+                   ("foresight.fit_batch", f.fit_batch),
+                   ("eval.episodes x eval.seeds", e.episodes * e.seeds)):
+        most = MAX_IMAGE_BATCH_VALUES // (h * w * 3)
+        _check(n <= most, key, f"<= {most} at camera.height/width={h}x{w} (a batch of images must "
+               "stay under 2^31 values)", n)
 
 
 def select(cfg: DictConfig, keys: list[str]) -> dict:

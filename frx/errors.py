@@ -21,3 +21,8 @@ class TrainingDiverged(RuntimeError):
 
 class DeviceSplit(ValueError):
     """An env batch that does not divide evenly over the devices."""
+
+
+class Refused(ValueError):
+    """A request refused before any work (a missing, unfinished or damaged input; a phase the
+    stage has no meaning for): the message says what to run instead."""

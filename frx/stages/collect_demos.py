@@ -95,3 +95,22 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
             success=final["success"]))
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def stage(job) -> dict:
+    """`frx collect-demos` (frx.pipeline): run, keep the resolved config beside the outputs,
+    print the success table; the manifest keeps the per-phase rates."""
+    from frx.config import to_yaml
+
+    cfg = job.cfg
+    metrics = run(job.task, job.out, int(cfg.demos.episodes), int(cfg.demos.batch), int(cfg.seed))
+    (job.out / "config.yaml").write_text(to_yaml(cfg))
+    print(f"collect-demos -> {job.out}")
+    phases = ("grasp", "insert", "rotate", "full")
+    print("  expert success: " + ", ".join(f"{k} {metrics[k]:.3f}" for k in phases))
+    for v, m in metrics["per_variant"].items():
+        rates = ", ".join(f"{k} {m[k]:.3f}" for k in phases)
+        print(f"  variant {v}: {rates} ({m['episodes']} episodes)")
+    print(f"  episodes: {metrics['episodes']}  nan resets: {metrics['nan_resets']}"
+          f"  wall: {metrics['wall_time_s']:.1f}s")
+    return {k: metrics[k] for k in phases}

@@ -77,3 +77,21 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
                "wall_time_s": time.time() - t0}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def stage(job) -> dict:
+    """`frx collect-terminals` (frx.pipeline), k < K: the chained bases, no residual."""
+    from frx.pipeline import bank
+    from frx.stages.methods import chained, rollout_parts
+
+    k, f, task = job.k, job.cfg.foresight, job.task
+    bases, net, make_rollout = rollout_parts(job.cfg, task, job.run_dir)
+    top_up = state_io.load(job.path(bank(k + 1))) if f.top_up_with_expert else None
+    starts = state_io.load(job.path(bank(k)))
+    m = run(task, make_rollout(int(f.batch)), chained(bases, None, task, net), starts, k - 1,
+            int(f.terminals), int(f.batch), int(job.cfg.seed), job.out,
+            max_batches=int(f.max_batches), top_up=top_up)
+    print(f"collect-terminals phase {k}: kept {m['kept']} of {m['wanted']} "
+          f"(base success {m['base_success_rate']:.3f} over {m['attempts']} episodes"
+          + (f", {m['from_expert']} expert states topped up" if m["from_expert"] else "") + ")")
+    return m

@@ -110,3 +110,21 @@ def run(task: WrenchTask, bank_path: Path, out_dir: Path, offsets: list[float], 
     except ImportError as e:  # a bare GPU image may lack matplotlib; the JSON is the result
         print(f"coupling: no plot ({e}); re-plot later with frx.stages.coupling.plot")
     return result
+
+
+def stage(job) -> dict:
+    """`frx coupling` (frx.pipeline): the curves from the expert's ROTATE start states."""
+    from frx.pipeline import K, bank
+
+    c = job.cfg.coupling
+    res = run(job.task, job.path(bank(K)), job.out, [float(x) / 1000 for x in c.offsets_mm],
+              [float(x) for x in c.depths], int(c.per_point), int(job.cfg.seed))
+    print(f"coupling -> {job.out}")
+    g, d = res["grasp_offset"], res["depth"]
+    print("  offset mm   nominal  privileged")
+    for o, a, b in zip(c.offsets_mm, g["nominal_insert"], g["privileged_insert"], strict=True):
+        print(f"  {float(o):9.1f}   {a:7.3f}  {b:10.3f}")
+    print("  depth   turned>=60  predicate")
+    for x, a, b in zip(d["depth"], d["turned_60"], d["rotated_predicate"], strict=True):
+        print(f"  {x:5.2f}   {a:10.3f}  {b:9.3f}")
+    return {}

@@ -248,3 +248,107 @@ def banks_from(run_dir: Path) -> dict[int, Any]:
 
     d = run_dir / "demos"
     return {INSERT: state_io.load(d / "start_insert.npz"), ROTATE: state_io.load(d / "start_rotate.npz")}
+
+
+def stage(job) -> dict:
+    """`frx evaluate` (frx.pipeline): every method whose policies exist, at the granularities
+    asked for, plus Table III's terminal scores by whatever predictors exist."""
+    from tqdm import tqdm
+
+    from frx import build, manifest
+    from frx.config import select
+    from frx.pipeline import BASES
+    from frx.stages import fit_predictor
+    from frx.stages import methods as m
+
+    cfg, run_dir, task = job.cfg, job.run_dir, job.task
+    policy, bases = m.load_bases(task, build.flow_config(cfg), run_dir)
+    banks = banks_from(run_dir)
+    episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
+    net = build.residual_net(cfg)
+    rollout = make_rollout(task, policy, net, float(cfg.residual.alpha), episodes * seeds)
+    g = cfg.eval.granularities
+    g = list(GRANULARITIES) if g == "all" else ([g] if isinstance(g, str) else list(g))
+    all_g = [x for x in GRANULARITIES if x in g]
+    params = lambda reward, k: m.residual_dir(run_dir, reward, k) / "params"  # noqa: E731
+
+    def covering(phases: set[int]) -> list[str]:  # the granularities whose phases all have a policy
+        span = lambda g: set(range(GRANULARITIES[g][0] + 1, GRANULARITIES[g][1] + 2))  # noqa: E731
+        return [g for g in all_g if span(g) <= phases]
+
+    base_in = [job.path(p) for p in BASES]
+    # name -> (Method, granularities, the artifacts its results depend on)
+    methods = {"base_e2e": (m.end_to_end(bases, task, net), [g for g in all_g if g == "full"], base_in),
+               "base_chained": (m.chained(bases, None, task, net), all_g, base_in)}
+    const = {k for k in (1, 2, 3) if params("constant", k).exists()}
+    if const:
+        zero = m.zero_residual(task, net)
+        res = tuple(m.load_residual(task, net, run_dir, "constant", k) if k in const else zero
+                    for k in (1, 2, 3))
+        methods["residual"] = (m.chained(bases, res, task, net), covering(const),
+                               base_in + [params("constant", k) for k in sorted(const)])
+        # ROTATE has no next phase: the foresight method's phase 3 is the constant-reward residual.
+        fore = {k for k in (1, 2) if params("foresight", k).exists()}
+        if fore:
+            fs = tuple(m.load_residual(task, net, run_dir, "foresight", k) if k in fore else zero
+                       for k in (1, 2)) + (res[2],)
+            have_f = fore | ({3} & const)
+            methods["foresight"] = (m.chained(bases, fs, task, net), covering(have_f),
+                                    base_in + [params("foresight", k) for k in sorted(fore)]
+                                    + [params("constant", 3)] * (3 in const))
+    if const != {1, 2, 3}:
+        print(f"evaluate: no constant-reward residual for phase(s) {sorted({1, 2, 3} - const)} "
+              "yet (train-residual --phase k); the residual methods skip the granularities "
+              "that need them")
+    # Table III: the boundary predictors score each method's terminal states where they exist.
+    net_p, scorers = build.predictor(cfg), {}
+    images = renderer(task)
+    for k, gran in zip((1, 2), SCORED_GRANULARITIES, strict=True):
+        if (run_dir / "predictor" / f"phase_{k}" / "params").exists():
+            like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+            pp, f = fit_predictor.load(run_dir, k, like), jax.jit(fit_predictor.shaping(net_p))
+            scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
+    predictors = sorted(run_dir.glob("predictor/phase_*/params"))
+    # Each (method, granularity) success rate is kept as soon as it is measured, keyed by the
+    # config and the artifacts that method depends on, so a re-run after a pre-emption (or after
+    # more residuals were trained) measures only what is new. The rates never depend on a
+    # predictor: the GRASP and INSERT terminal states are kept beside them and scored again by
+    # whatever predictors exist, so `make reproduce`'s second evaluate rolls out only the new
+    # (foresight) rows.
+    conf = select(cfg, ["task", "camera", "eval.episodes", "eval.seeds", "residual.alpha"])
+    prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
+                                                   *(q for _, _, ins in methods.values() for q in ins)}}
+    partial, term_dir = job.out / "partial.json", job.out / "terminals"
+    try:
+        kept = json.loads(partial.read_text()) if partial.exists() else {}
+    except json.JSONDecodeError:
+        kept = {}
+    results, scores = {}, {}
+    bar = tqdm(total=sum(len(g) for _, g, _ in methods.values()), desc="evaluate", unit="granularity")
+    for name, (method, grans, inputs) in methods.items():
+        scored = name != "base_e2e"
+        key = manifest.config_hash({"config": conf, "inputs": [prints[p] for p in inputs], "v": 2})
+        entry = kept.get(name) if isinstance(kept.get(name), dict) and kept[name].get("key") == key \
+            else {"key": key, "results": {}}
+        kept[name] = entry
+        term = lambda g, name=name, key=key: term_dir / f"{name}_{g}_{key[:12]}.npz"  # noqa: E731
+
+        def on_result(g, res, terminal, name=name, entry=entry, scored=scored, term=term):
+            if scored and g in SCORED_GRANULARITIES:  # before the rate: a kept rate has its states
+                state_io.save_arrays(term(g), terminal)
+            entry["results"][g] = res
+            partial.parent.mkdir(parents=True, exist_ok=True)
+            manifest.write_text_atomic(partial, json.dumps(kept))
+            bar.set_postfix_str(f"{name}/{g} {100 * res[0]:.1f}%")
+            bar.update(1)
+        done = {g: r for g, r in entry["results"].items() if g in grans
+                and not (scored and g in SCORED_GRANULARITIES and not term(g).exists())}
+        bar.update(len(done))
+        results[name] = evaluate(task, rollout, method, banks, grans, episodes, seeds,
+                                 done=done, on_result=on_result)
+        if scored and scorers:
+            scores[name] = {g: terminal_score(task, scorers[g], state_io.load(term(g)))
+                            for g in scorers if g in grans}
+    bar.close()
+    print(write(results, job.out, episodes, seeds, scores))
+    return {}

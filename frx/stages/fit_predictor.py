@@ -61,3 +61,40 @@ def params_like(net: ForesightPredictor, height: int, width: int):
 def shaping(net: ForesightPredictor):
     """The residual env's foresight hook: (params, images) -> p_phi(o') (paper Eq. 8)."""
     return lambda params, imgs: jax.nn.sigmoid(net.apply(params, {v: imgs[v] for v in VIEWS}))
+
+
+def load(run_dir: Path, k: int, like):
+    """The k -> k+1 predictor's params (k 1-based), refused if made for another boundary."""
+    from frx.errors import Refused
+
+    pdir = run_dir / "predictor" / f"phase_{k}"
+    try:
+        made_for = json.loads((pdir / "metrics.json").read_text()).get("boundary")
+    except (OSError, json.JSONDecodeError):
+        made_for = None
+    if made_for != f"{k}->{k + 1}":
+        raise Refused(f"{pdir} holds the predictor of boundary {made_for}, not {k}->{k + 1}; re-make it with "
+                      f"`frx fit-predictor --phase {k} --force run_dir={run_dir}`")
+    return checkpoints.load(pdir / "params", like)
+
+
+def stage(job) -> dict:
+    """`frx fit-predictor` (frx.pipeline): the manifest keeps the held-out quality."""
+    from frx import build
+    from frx.stages.train_base import load_policy
+
+    k, f = job.k, job.cfg.foresight
+    with np.load(job.path(f"terminals/phase_{k}/images.npz")) as z:
+        images = {v: z[v] for v in ("third", "wrist")}
+    with np.load(job.path(f"labels/phase_{k}/labels.npz")) as z:
+        kappa, k_rep = z["kappa"].astype(np.float32), int(z["k_rep"])
+    base_params = None
+    if f.init == "base":
+        _, base_params = load_policy(job.task, build.flow_config(job.cfg), job.path(f"base/phase_{k + 1}"))
+    m = run(build.predictor(job.cfg), images, kappa, k_rep,
+            FitConfig(epochs=int(f.epochs), batch=int(f.fit_batch), lr=float(f.lr)), int(job.cfg.seed),
+            job.out, f"{k}->{k + 1}", base_params)
+    q = m["test"]
+    print(f"fit-predictor {k}->{k + 1}: held-out accuracy {q['accuracy']:.3f} vs majority "
+          f"{q['majority']:.3f}, Brier {q['brier']:.4f}, ECE {q['ece']:.4f} (n_test {q['n_test']})")
+    return {x: q[x] for x in ("accuracy", "majority", "brier", "ece", "n_test")}

@@ -69,3 +69,22 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
                "nan_resets": nan_resets, "wall_time_s": time.time() - t0}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def stage(job) -> dict:
+    """`frx label-rollouts` (frx.pipeline): pi_{k+1} = base + its residual (foresight where a
+    phase follows it, else constant), from every terminal state of phase k."""
+    from frx.pipeline import K, policy_reward
+    from frx.stages.methods import chained, load_residual, rollout_parts, zero_residual
+
+    k, f, task = job.k, job.cfg.foresight, job.task
+    reward = policy_reward(k + 1)
+    bases, net, make = rollout_parts(job.cfg, task, job.run_dir)
+    residuals = [zero_residual(task, net)] * K
+    residuals[k] = load_residual(task, net, job.run_dir, reward, k + 1)
+    terminals = state_io.load(job.path(f"terminals/phase_{k}/terminals.npz"))
+    m = run(task, make, chained(bases, tuple(residuals), task, net), terminals, k, int(f.k_rep),
+            int(f.label_batch), int(job.cfg.seed), job.out)
+    print(f"label-rollouts {k}->{k + 1} (pi_{k + 1} = base + {reward} residual): {m['states']} states, "
+          f"mean label {m['mean_label']:.3f}, kappa histogram {m['kappa_histogram']}")
+    return m

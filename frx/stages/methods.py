@@ -66,3 +66,14 @@ def chained(bases: list, residuals: tuple | None, task: WrenchTask, net) -> Meth
 def end_to_end(bases: list, task: WrenchTask, net) -> Method:
     return Method((bases[3],) * 3, (zero_residual(task, net),) * 3, (wrist_trunk_params(bases[3]),) * 3,
                   jp.asarray(False))
+
+
+def rollout_parts(cfg, task: WrenchTask, run_dir: Path):
+    """The trained bases, the residual network and a rollout factory (n envs -> rollout), as
+    collect-terminals and label-rollouts both need them."""
+    from frx import build
+    from frx.stages import evaluate as ev
+
+    policy, bases = load_bases(task, build.flow_config(cfg), run_dir)
+    net = build.residual_net(cfg)
+    return bases, net, lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n)

@@ -161,3 +161,12 @@ def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
     lines += [f"| {k} | {v} |" for k, v in s["wall_time_s"].items()]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
     return s
+
+
+def stage(job) -> dict:
+    """`frx report` (frx.pipeline); `--out` puts it elsewhere than RUN_DIR/report."""
+    out = Path(job.options.get("out") or job.out)
+    s = write(job.run_dir, out, str(job.cfg.scale_name))
+    print(f"report -> {out / 'report.md'} (+ summary.json); stages took {s['wall_time_s']['total']} s "
+          f"on {s['device']}")
+    return {}

@@ -11,37 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from frx import checkpoints, manifest
-
-# (phase, stage, directory) in pipeline order; phase None = not tied to one phase.
-GRAPH = [(None, "collect-demos", "demos"), (None, "train-base", "base")]
-GRAPH += [(k, "train-residual constant", f"residual/constant/phase_{k}") for k in (1, 2, 3)]
-for _k in (2, 1):
-    GRAPH += [(_k, "collect-terminals", f"terminals/phase_{_k}"),
-              (_k, "label-rollouts", f"labels/phase_{_k}"), (_k, "fit-predictor", f"predictor/phase_{_k}"),
-              (_k, "train-residual foresight", f"residual/foresight/phase_{_k}")]
-GRAPH += [(None, "evaluate", "eval")]
-
-
-def command_for(rel: str) -> str:
-    """The `frx` command that makes the artifact directory `rel` (a GRAPH path)."""
-    stage = next(st for _, st, r in GRAPH if r == rel)
-    parts = rel.split("/")
-    if stage.startswith("train-residual"):
-        return f"train-residual --phase {parts[-1][-1]} reward={parts[1]}"
-    if parts[-1].startswith("phase_"):
-        return f"{stage} --phase {parts[-1][-1]}"
-    return stage
-
-
-def owner(path: Path, run_dir: Path) -> str | None:
-    """The GRAPH directory (relative to run_dir) that `path` lies in, or None."""
-    try:
-        rel = Path(path).resolve().relative_to(Path(run_dir).resolve()).as_posix()
-    except ValueError:
-        return None
-    hits = [r for _, _, r in GRAPH if rel == r or rel.startswith(r + "/")]
-    return max(hits, key=len) if hits else None
+from frx import checkpoints, manifest, pipeline
 
 
 def _metric(m: dict) -> str:
@@ -53,10 +23,11 @@ def _metric(m: dict) -> str:
 
 
 def rows(run_dir: Path, conf=None) -> list[dict]:
-    """One row per GRAPH artifact. `conf(keys) -> {key: value}` gives the current config; with
-    it, an artifact made with other values for its keys is stale too."""
+    """One row per artifact of the pipeline's graph. `conf(keys) -> {key: value}` gives the
+    current config; with it, an artifact made with other values for its keys is stale too."""
     out, stale_dirs = [], set()
-    for phase, stage, rel in GRAPH:  # upstream before downstream, so staleness flows down
+    for node in pipeline.graph():  # upstream before downstream, so staleness flows down
+        phase, stage, rel = node.k, node.label, node.rel
         d = run_dir / rel
         m = manifest.read(d)
         row = {"phase": phase, "stage": stage, "path": rel, "state": "missing", "metric": "", "wall_s": None}
@@ -64,7 +35,7 @@ def rows(run_dir: Path, conf=None) -> list[dict]:
             why = []
             for key, fp in m.get("inputs", {}).items():
                 p = manifest.input_path(d, key)
-                up = owner(p, run_dir)
+                up = pipeline.owner(p, run_dir)
                 try:
                     if manifest.fingerprint(p) != fp:
                         why.append(f"input {up or p} changed")
@@ -79,8 +50,8 @@ def rows(run_dir: Path, conf=None) -> list[dict]:
                 # A stage's phase and reward come from its command, not from the shared config.
                 if "phase" in now and phase is not None:
                     now["phase"] = phase
-                if "reward" in now and rel.startswith("residual/"):
-                    now["reward"] = rel.split("/")[1]
+                if "reward" in now and node.reward is not None:
+                    now["reward"] = node.reward
                 why += [f"config {k}: {m['config'][k]} -> {now[k]}" for k in m.get("config", {})
                         if manifest.config_hash({"v": m["config"][k]}) != manifest.config_hash({"v": now[k]})]
             if why:

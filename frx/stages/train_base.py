@@ -125,6 +125,31 @@ def train_one(task: WrenchTask, demos: dict, which: int | str, flow: FlowConfig,
     return metrics
 
 
+def run(task: WrenchTask, demos: dict, cfg, out_dir: Path) -> dict:
+    """`frx train-base`: every base policy of the config `cfg` (the full resolved config) from
+    the demonstrations, each into `out_dir/<name>`: one per phase, then the end-to-end one.
+    Returns {name: that policy's metrics}."""
+    from frx.build import flow_config
+
+    b, out = cfg.base, {}
+    for which in (0, 1, 2, E2E):
+        name = f"phase_{which + 1}" if which != E2E else E2E
+        m = train_one(task, demos, which, flow_config(cfg), int(b.steps), int(b.batch), float(b.lr),
+                      int(cfg.seed), out_dir / name)
+        print(f"train-base {name}: {m['samples']} samples, final loss {m['final_loss']:.4f}, "
+              f"{m['wall_time_s']:.1f}s")
+        out[name] = m
+    return out
+
+
+def stage(job) -> dict:
+    """The pipeline's entry (frx.pipeline): the demos in, the four policies out."""
+    from frx.sim import state_io
+
+    run(job.task, state_io.load(job.path("demos/demos.npz")), job.cfg, job.out)
+    return {}
+
+
 def load_policy(task: WrenchTask, flow: FlowConfig, path: Path):
     """(policy, params) of a trained base, restored onto the structure of a fresh init."""
     policy = make_policy(flow)

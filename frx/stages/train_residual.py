@@ -194,3 +194,37 @@ def _resume(ckpt: Path, fingerprint: str) -> tuple[list, int, float]:
         print(f"train-residual: {ckpt} is from a different configuration; starting afresh")
         return [], 0, 0.0
     return [list(r) for r in meta["rows"]], len(meta["rows"]), float(meta["wall_s"])
+
+
+def stage(jobs: list) -> list[dict]:
+    """`frx train-residual` (frx.pipeline): the phases not up to date, trained together; the
+    manifest of each keeps its final success and NaN resets."""
+    from frx import build
+    from frx.pipeline import bank
+    from frx.sim import state_io
+    from frx.stages import fit_predictor
+
+    cfg = jobs[0].cfg
+    # Both rewards carry the predictor hook (zeros for constant, behind a traced off-switch), so
+    # every residual run compiles the same program.
+    net_p = build.predictor(cfg)
+    like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+    runs = []
+    for job in jobs:
+        foresight = job.reward == "foresight"
+        if job.force:  # redo means from iteration 0, not a resume from a finished checkpoint
+            import shutil
+
+            shutil.rmtree(job.out / "ckpt", ignore_errors=True)
+        shaping_params = (fit_predictor.load(job.run_dir, job.k, like) if foresight else
+                          jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), like))
+        runs.append(PhaseRun(job.k - 1, job.path(f"base/phase_{job.k}"), state_io.load(job.path(bank(job.k))),
+                             job.out, shaping_params, foresight))
+    r = cfg.residual
+    ms = run(job.task, runs, build.flow_config(cfg), build.ppo_config(cfg), int(r.warmup_iters), int(r.iters),
+             float(r.alpha), int(cfg.seed), build.net_sizes(cfg), int(r.bank_size),
+             shaping=fit_predictor.shaping(net_p), checkpoint_every=int(r.checkpoint_every))
+    for job, m in zip(jobs, ms, strict=True):
+        print(f"train-residual phase {job.k} -> {job.out}: {m['samples']} samples, "
+              f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
+    return [{"final_success": m["final_success"], "nan_resets": m["nan_resets"]} for m in ms]

@@ -1,0 +1,356 @@
+"""The pipeline's stage graph, declared once.
+
+`STAGES` is the table: each stage names its artifact directory, the artifacts it reads, the
+config keys its outputs depend on and the function that runs it (in `frx/stages/`). From it
+come the `frx` subcommands (frx.cli), the input checks, freshness and manifests (`execute`),
+the rows of `frx status` (`graph`), and the plans of `frx backward` (Algorithm 1) and
+`frx reproduce`. This module imports nothing heavy: `frx status` and `--help` stay fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from frx import errors
+
+PHASES = ("grasp", "insert", "rotate")  # the task's phases, in order; K = len(PHASES)
+K = len(PHASES)
+BASES = [f"base/phase_{k}/params" for k in range(1, K + 1)] + ["base/e2e/params"]
+
+
+def bank(k: int) -> str:
+    """The expert's start states of phase k (1-based)."""
+    return f"demos/start_{PHASES[k - 1]}.npz"
+
+
+@dataclass
+class Job:
+    """One stage run: the stage, the resolved config, its phase and reward where it has them."""
+
+    stage: Stage
+    cfg: Any  # the resolved DictConfig
+    force: bool = False
+    options: dict = field(default_factory=dict)  # the stage's extra CLI options
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.cfg.run_dir)
+
+    @property
+    def k(self) -> int | None:
+        return int(self.cfg.phase) if self.stage.phases else None
+
+    @property
+    def reward(self) -> str | None:
+        return str(self.cfg.reward) if self.stage.rewards else None
+
+    @property
+    def rel(self) -> str:
+        return self.stage.out.format(k=self.k, reward=self.reward)
+
+    @property
+    def out(self) -> Path:
+        return self.run_dir / self.rel
+
+    def path(self, rel: str) -> Path:
+        return self.run_dir / rel
+
+    @cached_property
+    def inputs(self) -> list[Path]:
+        return [self.path(r) for r in self.stage.reads(self)]
+
+    @property
+    def task(self):
+        from frx.build import make_task
+
+        return make_task(self.cfg)
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str  # the `frx` subcommand
+    out: str  # its artifact directory under run_dir; {k}: the phase (1-based), {reward}
+    run: str  # "module:function"; function(job) -> manifest metrics (grouped: jobs -> list)
+    keys: tuple[str, ...] = ()  # config keys its outputs depend on (recorded in the manifest)
+    reads: Callable[[Job], list[str]] = lambda job: []  # artifacts it reads, checked in order
+    phases: str = ""  # "": not per phase; "all": 1..K; "boundaries": 1..K-1 (k -> k+1)
+    rewards: tuple[str, ...] = ()  # values of `reward=` that give it separate outputs
+    tracked: bool = True  # writes a manifest: freshness, `frx status`, skipped when up to date
+    grouped: bool = False  # several phases run as one call (`--phase 1,2,3`)
+    options: tuple[tuple[str, str], ...] = ()  # extra CLI options: (name, help), a path each
+    check: Callable[[Job], None] | None = None  # refusals that come before any input is read
+    help: str = ""
+
+    def function(self) -> Callable:
+        module, name = self.run.split(":")
+        return getattr(importlib.import_module(module), name)
+
+
+def _last_phase_has_no_foresight(job: Job) -> None:
+    if job.reward == "foresight" and job.k == K:
+        raise errors.Refused(f"{PHASES[-1].upper()} is the last phase: it has no next phase to foresee, "
+                             "so its foresight residual is the constant-reward one "
+                             f"(`reward=constant --phase {K}`)")
+
+
+def _evaluate_reads(job: Job) -> list[str]:
+    """The bases and the start banks, plus every residual and predictor made so far: the
+    methods evaluate measures are those whose policies exist."""
+    made = [f"residual/{r}/phase_{k}/params" for r in ("constant", "foresight") for k in range(1, K + 1)]
+    made += [f"predictor/phase_{k}/params" for k in range(1, K)]
+    return BASES + [bank(k) for k in range(2, K + 1)] + [p for p in made if job.path(p).exists()]
+
+
+def policy_reward(k: int) -> str:
+    """The residual of pi_k in Algorithm 1: foresight where a phase follows k, else constant."""
+    return "foresight" if k < K else "constant"
+
+
+def _label_reads(job: Job) -> list[str]:
+    nxt = job.k + 1  # labels come from pi_{k+1}
+    return [f"terminals/phase_{job.k}/terminals.npz", f"residual/{policy_reward(nxt)}/phase_{nxt}/params",
+            *BASES]
+
+
+STAGES: dict[str, Stage] = {s.name: s for s in [
+    Stage("collect-demos", "demos", "frx.stages.collect_demos:stage", ("task", "demos", "seed"),
+          help="Scripted expert from reset: demonstrations, phase start banks, per-phase success."),
+    Stage("train-base", "base", "frx.stages.train_base:stage", ("task", "camera", "base", "seed"),
+          lambda job: ["demos/demos.npz"],
+          help="Behaviour-clone the flow-matching base policies: one per phase and one end-to-end."),
+    Stage("train-residual", "residual/{reward}/phase_{k}", "frx.stages.train_residual:stage",
+          ("task", "camera", "base", "residual", "ppo", "reward", "phase", "seed", "foresight.token",
+           "foresight.heads"),
+          lambda job: [f"base/phase_{job.k}/params", bank(job.k)]
+          + ([f"predictor/phase_{job.k}/params"] if job.reward == "foresight" else []),
+          phases="all", rewards=("constant", "foresight"), grouped=True, check=_last_phase_has_no_foresight,
+          help="PPO on a residual over the frozen base of one phase (reward=constant or foresight). "
+               "Several phases train as independent runs in one program (one simulator batch for all)."),
+    Stage("collect-terminals", "terminals/phase_{k}", "frx.stages.collect_terminals:stage",
+          ("task", "camera", "base", "residual.alpha", "foresight.terminals", "foresight.batch",
+           "foresight.max_batches", "foresight.top_up_with_expert", "phase", "seed"),
+          lambda job: [bank(job.k), *BASES], phases="boundaries",
+          help="Successful terminal states (+ both images) of the base policy of phase k < K."),
+    Stage("label-rollouts", "labels/phase_{k}", "frx.stages.label_rollouts:stage",
+          ("task", "camera", "base", "residual", "foresight.k_rep", "foresight.label_batch", "phase", "seed"),
+          _label_reads, phases="boundaries",
+          help="kappa_i: K_rep rollouts of pi_{k+1} (base + residual) from every terminal state of phase k."),
+    Stage("fit-predictor", "predictor/phase_{k}", "frx.stages.fit_predictor:stage",
+          ("camera", "foresight.epochs", "foresight.fit_batch", "foresight.lr", "foresight.token",
+           "foresight.heads", "foresight.init", "phase", "seed"),
+          lambda job: [f"terminals/phase_{job.k}/images.npz", f"labels/phase_{job.k}/labels.npz"]
+          # the next phase's base encoder: it is the policy that sees these states
+          + ([f"base/phase_{job.k + 1}/params"] if job.cfg.foresight.init == "base" else []),
+          phases="boundaries",
+          help="The foresight predictor of boundary k -> k+1 from terminal images and their labels."),
+    Stage("evaluate", "eval", "frx.stages.evaluate:stage", ("task", "camera", "eval", "residual.alpha"),
+          _evaluate_reads,
+          help="Success of each method at every granularity (E episodes x S seeds, mean +- std), and the "
+               "predictors' mean score on each method's GRASP and INSERT terminal states."),
+    Stage("report", "report", "frx.stages.report:stage", reads=lambda job: ["eval/metrics.json"],
+          tracked=False, options=(("out", "report directory (default RUN_DIR/report)"),),
+          help="report.md (Tables I-III beside the paper's, curves, reliability diagrams, wall times) and "
+               "summary.json, from the run directory's artifacts only."),
+    Stage("coupling", "coupling", "frx.stages.coupling:stage", reads=lambda job: [bank(K)], tracked=False,
+          help="Coupling study: grasp offset -> insertion, engagement depth -> rotation "
+               "(needs collect-demos)."),
+    Stage("video", "videos", "frx.stages.video:stage", tracked=False, options=(("out", "mp4 path"),),
+          help="Write an mp4 of expert episodes from both cameras, side by side."),
+    Stage("bench", "bench", "frx.stages.bench:stage", tracked=False,
+          options=(("json", "also write results here"),),
+          help="Env control-steps/s vs batch size, physics only and with both cameras, plus compile time."),
+]}
+
+
+# ---- the graph: artifacts, in pipeline order --------------------------------------------------
+
+@dataclass(frozen=True)
+class Node:
+    """One artifact directory: a stage at one phase and reward."""
+
+    stage: str
+    k: int | None = None
+    reward: str | None = None
+
+    @property
+    def rel(self) -> str:
+        return STAGES[self.stage].out.format(k=self.k, reward=self.reward)
+
+    @property
+    def label(self) -> str:
+        return f"{self.stage} {self.reward}" if self.reward else self.stage
+
+    def args(self) -> list[str]:
+        """The `frx` command (as arguments) that makes this artifact."""
+        return ([self.stage] + (["--phase", str(self.k)] if self.k is not None else [])
+                + ([f"reward={self.reward}"] if self.reward else []))
+
+    @property
+    def command(self) -> str:
+        return " ".join(self.args())
+
+
+UPSTREAM = [Node("collect-demos"), Node("train-base")]
+
+
+def algorithm1(n: int = K) -> list[Node]:
+    """Backward foresight induction (paper Alg. 1): the last phase with its own reward, then for
+    k = K-1..1 the base's terminal states, their labels from pi_{k+1}, the predictor, and pi_k
+    with the foresight reward."""
+    out = [Node("train-residual", n, "constant")]
+    for k in range(n - 1, 0, -1):
+        out += [Node("collect-terminals", k), Node("label-rollouts", k), Node("fit-predictor", k),
+                Node("train-residual", k, "foresight")]
+    return out
+
+
+def graph(n: int = K) -> list[Node]:
+    """Every tracked artifact, upstream before downstream (so staleness flows down)."""
+    return (UPSTREAM + [Node("train-residual", k, "constant") for k in range(1, n)] + algorithm1(n)
+            + [Node("evaluate")])
+
+
+def backward_plan(n: int = K) -> list[list[str]]:
+    """Algorithm 1 as stage commands, after the stages it needs; each stage skips itself when
+    its outputs are up to date."""
+    return [node.args() for node in UPSTREAM + algorithm1(n)]
+
+
+def reproduce_plan(n: int = K) -> list[list[str]]:
+    """`make reproduce` as stage commands: demos, bases, the constant-reward baseline of every
+    phase in one program, a first evaluation (base and residual rows, kept in eval/partial.json
+    so the second pass only adds the foresight rows), backward foresight induction, the full
+    evaluation and the report."""
+    constant = ["train-residual", "--phase", ",".join(map(str, range(1, n + 1))), "reward=constant"]
+    return ([node.args() for node in UPSTREAM] + [constant, ["evaluate"]]
+            + [node.args() for node in algorithm1(n)[1:]] + [["evaluate"], ["report"]])
+
+
+def owner(path: Path, run_dir: Path) -> str | None:
+    """The artifact directory (relative to run_dir) that `path` lies in, or None."""
+    try:
+        rel = Path(path).resolve().relative_to(Path(run_dir).resolve()).as_posix()
+    except ValueError:
+        return None
+    hits = [n.rel for n in graph() if rel == n.rel or rel.startswith(n.rel + "/")]
+    return max(hits, key=len) if hits else None
+
+
+def command_for(rel: str) -> str:
+    """The `frx` command that makes the artifact directory `rel`."""
+    return next(n.command for n in graph() if n.rel == rel)
+
+
+# ---- running one stage --------------------------------------------------------------------------
+
+def need(path: Path, run_dir: Path) -> None:
+    """Refuse, before any work, an upstream artifact that is absent, unfinished or damaged,
+    naming the command that makes it."""
+    from frx import manifest
+
+    if not run_dir.is_dir():
+        raise errors.Refused(f"run directory {run_dir} does not exist; run `frx collect-demos "
+                             f"run_dir={run_dir}` first, or point run_dir= at an existing run")
+    rel = owner(path, run_dir)
+    if not path.exists():
+        maker = command_for(rel) if rel else "the stage that makes it"
+        raise errors.Refused(f"{path} is missing; run `frx {maker} run_dir={run_dir}` first")
+    if rel is None:
+        return
+    d, cmd = run_dir / rel, command_for(rel)
+    if not (d / manifest.NAME).exists():
+        raise errors.Refused(f"{d} is incomplete (`frx {cmd}` did not finish); re-run `frx {cmd} "
+                             f"run_dir={run_dir}`")
+    if manifest.read(d) is None:
+        raise errors.Refused(f"{d / manifest.NAME} is corrupt; re-run `frx {cmd} --force run_dir={run_dir}` "
+                             "to re-make that artifact")
+
+
+def _check_phase(job: Job) -> None:
+    if job.stage.phases == "boundaries" and job.k == K:
+        pairs = " and ".join(f"{k} -> {k + 1}" for k in range(1, K))
+        use = " or ".join(f"--phase {k}" for k in range(1, K))
+        raise errors.Refused(f"phase={K} is the last phase: the boundaries are {pairs}; use {use}")
+
+
+def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None = None) -> None:
+    """Run `stage` once per config (one per phase asked for): refuse bad requests and missing or
+    damaged inputs first, skip outputs that are up to date, then run and write each manifest."""
+    from frx import config, manifest
+
+    t0 = time.time()
+    jobs = [Job(stage, c, force, dict(options or {})) for c in cfgs]
+    for job in jobs:
+        _check_phase(job)
+        if stage.check:
+            stage.check(job)
+        for p in job.inputs:
+            need(p, job.run_dir)
+    pending = []
+    for job in jobs:
+        if stage.tracked:
+            keys = config.select(job.cfg, list(stage.keys))
+            if not force and manifest.is_fresh(job.out, stage.name, keys, job.inputs):
+                print(f"{stage.name}: {job.out} is up to date (same config and inputs); skipped "
+                      "(--force redoes it)")
+                continue
+            # The outputs are about to be replaced: until the new manifest is written they are not
+            # whole, so a kill from here on leaves the stage "partial", never "done" with mixed outputs.
+            (job.out / manifest.NAME).unlink(missing_ok=True)
+        pending.append(job)
+    if not pending:
+        return
+    run = stage.function()
+    metrics = run(pending) if stage.grouped else [run(job) for job in pending]
+    if not stage.tracked:
+        return
+    for job, m in zip(pending, metrics, strict=True):
+        manifest.write(job.out, stage.name, config.select(job.cfg, list(stage.keys)), job.inputs, m,
+                       time.time() - t0)
+        manifest.mark_run(job.run_dir, str(job.cfg.task_name), str(job.cfg.scale_name))
+
+
+# ---- running a plan of stages -------------------------------------------------------------------
+
+def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str], debug: bool,
+             plan_only: bool, isolate: bool, run_one: Callable[[list[str]], int],
+             clock=None) -> tuple[int, list[tuple[str, float]]]:
+    """Run stage commands in order, in this process (`run_one`: compiled programs are shared
+    between stages) or each in its own (`isolate`); stop at the first failure. Returns (exit
+    code, [(stage, seconds)])."""
+    import subprocess
+
+    from frx.compiled import release_if_many_maps
+
+    times = []
+    for i, stage_args in enumerate(plan, 1):
+        cmd = [*stage_args, "--config", config, *overrides] + (["--debug"] if debug else [])
+        print(f"{name} [{i}/{len(plan)}] frx {' '.join(cmd)}", flush=True)
+        if plan_only:
+            continue
+        t = time.time()
+        if clock is not None:
+            clock.begin(" ".join(stage_args))
+        rc = subprocess.run([sys.executable, "-m", "frx.cli", *cmd]).returncode if isolate else run_one(cmd)
+        if not isolate:
+            release_if_many_maps()  # a CPU process would otherwise run out of memory maps
+        times.append((" ".join(stage_args), time.time() - t))
+        if clock is not None:
+            clock.end()
+        if rc != 0:
+            print(f"frx: error: {name} stopped at stage {i} (`frx {' '.join(stage_args)}`, exit {rc}); "
+                  f"fix it and re-run {name}: finished stages are skipped", file=sys.stderr)
+            return rc, times
+    return 0, times
+
+
+def plan_overrides(args: list[str]) -> list[str]:
+    """A plan's overrides for every stage: each stage command sets its own phase and reward."""
+    return [a for a in args if not a.startswith("phase=") and not a.startswith("reward=")]

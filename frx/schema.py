@@ -1,0 +1,241 @@
+"""The typed schema of every config key: its type, its default and its allowed range.
+
+This is the one place a key is declared. Hydra composes `conf/<experiment>.yaml` on top of it
+(the experiment's defaults list names `frx_schema`), then the scale preset; OmegaConf enforces
+the types while composing, and `check_bounds` the ranges declared here right after. Keys whose
+value depends on the scale are `MISSING` here and set by every `conf/scale/*.yaml`.
+
+To add a key: one field below, e.g. in `Base`:
+    ema: float = num(0.999, ge=0, lt=1, doc="EMA decay of the weights used for rollouts")
+(and, only if it differs between scales, its value in `conf/scale/*.yaml`).
+
+Upper bounds keep a typo from starting hours of compute or exhausting memory: env batches stop
+at 65,536 (4x the largest batch benchmarked on an H100, 16,384), images at 512 x 512 (8x the
+default side), and `frx.config` refuses any batch of images past 2^31 values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import operator
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+
+MAX_ENVS = 65_536  # one simulator batch
+MAX_SIDE = 512  # camera height / width in pixels
+
+
+def num(default: Any = MISSING, *, gt: float | None = None, ge: float | None = None,
+        lt: float | None = None, le: float | None = None, allowed: str | None = None,
+        noun: str = "", doc: str = "") -> Any:
+    """A numeric key (or, with a list default, a list whose every element is bounded).
+    `allowed` replaces the generated range text; `noun` prefixes it ("an integer >= 0")."""
+    meta = {"gt": gt, "ge": ge, "lt": lt, "le": le, "allowed": allowed, "noun": noun, "doc": doc}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def choice(default: str, options: tuple[str, ...], doc: str = "") -> Any:
+    return field(default=default, metadata={"choices": options, "doc": doc})
+
+
+@dataclass
+class Task:
+    substeps: int = num(10, gt=0, le=100, doc="physics substeps of 5 ms per 20 Hz control step")
+    horizons: list[int] = num([160, 200, 200], gt=0, le=10_000, doc="GRASP, INSERT, ROTATE steps")
+    across_flats: list[float] = num([0.016, 0.018, 0.020, 0.022, 0.024], gt=0, le=0.1,
+                                    doc="nut sizes of the 5 variants, m")
+    clearance: float = num(0.0012, gt=0, lt=0.002, allowed="(0, 0.002) m",
+                           doc="total jaw-to-flat clearance, m")
+
+
+@dataclass
+class Camera:
+    # height / width: one image-shape rule in frx.config (>= 16, <= MAX_SIDE, multiples of 8).
+    height: int = 64
+    width: int = 64
+    cast: str = choice("auto", ("auto", "dense", "loop"),
+                       "ray-cast schedule (dense on CPU, loop on GPU for auto); same pixels")
+
+
+@dataclass
+class Bench:
+    batch_sizes: list[int] = num(MISSING, gt=0, le=MAX_ENVS)
+    steps: int = num(MISSING, gt=0, le=100_000)
+    render_only: bool = False  # skip the physics-only rows
+    bounds_batch: int = num(0, ge=0, le=MAX_ENVS, doc="> 0: physics with solver work removed")
+    scaling_per_device: int = num(0, ge=0, le=MAX_ENVS, doc="> 0: weak scaling, envs per device")
+    policy_batch: int = num(0, ge=0, le=MAX_ENVS, doc="> 0: the residual env with the base in it")
+    policy_groups: int = num(1, gt=0, le=16, doc="phase runs of policy_batch envs stepped together")
+
+
+@dataclass
+class Video:
+    episodes: int = num(2, gt=0, le=64)
+    fps: int = num(20, gt=0, le=240)
+
+
+@dataclass
+class Coupling:
+    offsets_mm: list[float] = num([-10, -6, -3, -1.5, 0, 1.5, 3, 6, 10], ge=-50, le=50)
+    depths: list[float] = num([1.0, 0.83, 0.67, 0.5, 0.33, 0.17], gt=0, le=1)
+    per_point: int = num(MISSING, gt=0, le=MAX_ENVS)
+
+
+@dataclass
+class Demos:
+    episodes: int = num(MISSING, gt=0, le=MAX_ENVS, doc="expert episodes (states + actions stored)")
+    batch: int = num(MISSING, gt=0, le=MAX_ENVS, doc="episodes per device batch")
+
+
+@dataclass
+class Base:
+    """The flow-matching chunk policy (the pi0 stand-in)."""
+
+    horizon: int = num(20, gt=0, le=200, doc="action chunk length H")
+    hidden: int = num(512, gt=0, le=8192)
+    depth: int = num(3, gt=0, le=64)
+    flow_steps: int = num(10, gt=0, le=1000)
+    lr: float = num(3.0e-4, gt=0, le=1)
+    steps: int = num(MISSING, gt=0, le=10_000_000)
+    batch: int = num(MISSING, gt=0, le=MAX_ENVS, doc="samples per step, each rendered from both cameras")
+
+
+@dataclass
+class Residual:
+    alpha: float = num(0.1, gt=0, le=1, allowed="(0, 1]", doc="a = base + alpha * residual")
+    checkpoint_every: int = num(10, gt=0, doc="iterations between resumable checkpoints (ckpt/)")
+    lstm: list[int] = num([256, 256], gt=0, le=4096)
+    mlp: list[int] = num([512, 256, 128], gt=0, le=8192)
+    bank_size: int = num(MISSING, gt=0, le=1_000_000, doc="start states per phase (resampled)")
+    warmup_iters: int = num(MISSING, ge=0, le=100_000, doc="critic-only iterations")
+    iters: int = num(MISSING, gt=0, le=100_000, doc="joint iterations")
+
+
+@dataclass
+class Foresight:
+    """collect-terminals, label-rollouts, fit-predictor (paper Sec. VI-A, Alg. 2)."""
+
+    terminals: int = num(2560, gt=0, le=1_000_000, doc="N successful terminal states per boundary")
+    batch: int = num(2048, gt=0, le=MAX_ENVS, doc="collect-terminals episodes per batch (= eval E x S)")
+    max_batches: int = num(64, gt=0, le=1_000_000, doc="give up after this many batches")
+    top_up_with_expert: bool = False  # fill a shortfall with expert boundary states (smoke only)
+    k_rep: int = num(5, gt=0, le=100, doc="label rollouts per terminal state")
+    label_batch: int = num(2048, gt=0, le=MAX_ENVS, doc="label-rollouts envs per batch (= eval E x S)")
+    epochs: int = num(20, gt=0, le=10_000)
+    fit_batch: int = num(128, gt=0, le=MAX_ENVS)
+    lr: float = num(3.0e-4, gt=0, le=1)
+    token: int = num(128, gt=0, le=4096)
+    heads: int = num(4, gt=0, le=64)
+    init: str = choice("base", ("base", "scratch"), "predictor trunks from the base encoder or scratch")
+
+
+@dataclass
+class Eval:
+    # "all" or a list of granularities: a union OmegaConf cannot type; frx.config checks it.
+    granularities: Any = "all"
+    episodes: int = num(MISSING, gt=0, le=MAX_ENVS, doc="E, per seed")
+    seeds: int = num(MISSING, gt=0, le=64, doc="S")
+
+
+@dataclass
+class PPO:
+    num_envs: int = num(MISSING, gt=0, le=MAX_ENVS)
+    rollout_len: int = num(64, gt=0, le=10_000)
+    epochs: int = num(4, gt=0, le=1000)
+    minibatches: int = num(4, gt=0, le=MAX_ENVS)
+    gamma: float = num(0.99, gt=0, le=1)
+    lam: float = num(0.95, ge=0, le=1)
+    clip: float = num(0.2, gt=0, le=10)
+    vf_coef: float = num(0.5, ge=0, le=100)
+    ent_coef: float = num(0.0, ge=0, le=10)
+    lr: float = num(3.0e-4, gt=0, le=1)
+    max_grad_norm: float = num(0.5, gt=0, le=1e6)
+
+
+@dataclass
+class Config:
+    task_name: str = MISSING  # a run directory holds one task's artifacts (checked by every stage)
+    scale_name: str = MISSING  # set by the scale preset
+    run_dir: str = "runs/wrench"
+    phase: int = num(1, ge=1, le=3, allowed="1..3", doc="GRASP, INSERT, ROTATE")
+    seed: int = num(0, ge=0, le=2**31 - 1, noun="an integer ")
+    reward: str = choice("constant", ("constant", "foresight"), "train-residual: beta or beta * p_phi")
+    task: Task = field(default_factory=Task)
+    camera: Camera = field(default_factory=Camera)
+    bench: Bench = field(default_factory=Bench)
+    video: Video = field(default_factory=Video)
+    coupling: Coupling = field(default_factory=Coupling)
+    demos: Demos = field(default_factory=Demos)
+    base: Base = field(default_factory=Base)
+    residual: Residual = field(default_factory=Residual)
+    foresight: Foresight = field(default_factory=Foresight)
+    eval: Eval = field(default_factory=Eval)
+    ppo: PPO = field(default_factory=PPO)
+
+
+def register() -> None:
+    """Make the schema composable as `frx_schema` (Hydra's ConfigStore)."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="frx_schema", node=Config)
+
+
+def fields() -> dict[str, dataclasses.Field]:
+    """Every leaf key, dotted ("ppo.lr"), with its field (type and metadata)."""
+    out: dict[str, dataclasses.Field] = {}
+
+    def walk(cls, prefix: str) -> None:
+        for f in dataclasses.fields(cls):
+            sub = _dataclass_of(f)
+            if sub is not None:
+                walk(sub, f"{prefix}{f.name}.")
+            else:
+                out[prefix + f.name] = f
+
+    walk(Config, "")
+    return out
+
+
+def _dataclass_of(f: dataclasses.Field):
+    if f.default_factory is not dataclasses.MISSING:
+        made = f.default_factory()
+        if dataclasses.is_dataclass(made):
+            return type(made)
+    return None
+
+
+def type_phrase(f: dataclasses.Field) -> str:
+    """What a value of this key must be, in words (for a type error)."""
+    if f.metadata.get("allowed"):
+        return f.metadata["allowed"]
+    if f.metadata.get("choices"):
+        return " | ".join(f.metadata["choices"])
+    t = str(f.type)
+    for name, words in (("list[int]", "a list of integers"), ("list[float]", "a list of numbers"),
+                        ("int", "an integer"), ("float", "a number"), ("bool", "true or false"),
+                        ("str", "a string")):
+        if t == name:
+            return words
+    return "a value of type " + t
+
+
+def violation(f: dataclasses.Field, value: Any) -> str | None:
+    """The allowed range `value` falls outside of (as the error shows it), or None."""
+    m = f.metadata
+    if m.get("choices"):
+        return None if value in m["choices"] else " | ".join(m["choices"])
+    values = value if isinstance(value, list | tuple) else [value]
+    tests = (("gt", operator.gt, "> {}"), ("ge", operator.ge, ">= {}"), ("lt", operator.lt, "< {}"),
+             ("le", operator.le, "<= {}"))
+    for v in values:
+        if not isinstance(v, int | float) or isinstance(v, bool):
+            continue
+        for op, ok, text in tests:
+            b = m.get(op)
+            if b is not None and not ok(v, b):
+                return m.get("allowed") or m.get("noun", "") + text.format(b)
+    return None

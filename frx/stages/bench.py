@@ -1,0 +1,54 @@
+"""bench: env control-steps/s vs batch size, physics only and with both cameras, compile time;
+optionally what bounds physics, the base policy in the loop, and weak scaling over devices."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def stage(job) -> dict:
+    """`frx bench` (frx.pipeline); `--json PATH` also writes the results there."""
+    import jax
+
+    from frx import build
+    from frx.bench import bounds, contacts_per_env, measure
+
+    b, task, rows = job.cfg.bench, job.task, []
+    print(f"{'batch':>6} {'render':>6} {'steps/s':>12} {'compile s':>10}")
+    for render in [False, True][int(bool(b.render_only)):]:
+        for n in b.batch_sizes:
+            r = measure(task, int(n), int(b.steps), render)
+            rows.append(r)
+            print(f"{r['batch']:>6} {str(r['render']):>6} {r['steps_per_s']:>12.0f} {r['compile_s']:>10.1f}")
+    print(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}")
+    result = {"throughput": rows, "contacts_per_env": contacts_per_env(task),
+              "substeps": task.config.substeps, "solver_iterations": int(task.mjx_model.opt.iterations)}
+    if b.bounds_batch:
+        print(f"what bounds physics at {b.bounds_batch} envs ({result['contacts_per_env']} contact slots "
+              f"per env, {task.config.substeps} substeps):")
+        result["bounds"] = bounds(task, int(b.bounds_batch), int(b.steps))
+        for r in result["bounds"]:
+            print(f"  {r['case']:<40} {r['steps_per_s']:>12.0f} steps/s")
+    if b.policy_batch:
+        from frx.bench import measure_policy_loop
+        from frx.stages.train_base import make_policy
+
+        r = measure_policy_loop(task, make_policy(build.flow_config(job.cfg)), int(b.policy_batch),
+                                int(b.steps), int(b.policy_groups))
+        result["policy_loop"] = r
+        print(f"with the base policy in the loop (residual env, zero residual), {r['groups']} "
+              f"group(s) x {r['batch']} envs: {r['steps_per_s']:.0f} steps/s "
+              f"(compile {r['compile_s']:.1f} s)")
+    if b.scaling_per_device:
+        from frx.bench import scaling
+
+        per = int(b.scaling_per_device)
+        print(f"weak scaling, {per} envs per device, both cameras:")
+        result["scaling"] = scaling(task, per, int(b.steps), render=True)
+        for r in result["scaling"]:
+            print(f"  {r['devices']} device(s) {r['batch']:>7} envs {r['steps_per_s']:>12.0f} steps/s "
+                  f"efficiency {100 * r['efficiency']:.1f}%")
+    if job.options.get("json"):
+        Path(job.options["json"]).write_text(json.dumps(result, indent=2))
+    return {}
