@@ -147,10 +147,10 @@ def _plan(name: str, plan: list[list[str]], ctx: typer.Context, config: str, deb
             clock.stop()
     if rc:
         raise typer.Exit(rc)
-    if not plan_only:
-        rows = "".join(f"\n  {t:7.1f} s  {s}" for s, t in times)
-        end = f"{cfg.run_dir}/report/report.md" if plan[-1] == ["report"] else str(cfg.run_dir)
-        typer.echo(f"{name}: done in {time.time() - t0:.0f}s -> {end}{rows}")
+    if not plan_only:  # the stage times, then (last, for a script or a reader) where it all went
+        typer.echo("".join(f"  {t:7.1f} s  {s}\n" for s, t in times)
+                   + f"{name}: done in {time.time() - t0:.0f}s -> "
+                   + (f"{cfg.run_dir}/report/report.md" if plan[-1] == ["report"] else str(cfg.run_dir)))
 
 
 @app.command("backward", context_settings=_EXTRA)
