@@ -17,8 +17,10 @@ install: $(BIN)/frx
 test: install
 	$(BIN)/python -m pytest tests --durations=25
 
+# The whole pipeline at smoke scale on the CPU (tiny counts, every code path); its last line is
+# the report's path. Not through $(MAKE) reproduce: make would print "Leaving directory" after it.
 smoke: install
-	$(MAKE) reproduce SCALE=smoke RUN_DIR=runs/smoke
+	$(BIN)/frx reproduce scale=smoke run_dir=runs/smoke $(EXTRA)
 
 bench: install
 	$(BIN)/frx bench scale=$(SCALE)

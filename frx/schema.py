@@ -136,7 +136,8 @@ class Foresight:
 @dataclass
 class Eval:
     # "all" or a list of granularities: a union OmegaConf cannot type; frx.config checks it.
-    granularities: Any = "all"
+    granularities: Any = field(default="all", metadata={
+        "allowed": "all or a list of grasp, insert, rotate, grasp_insert, insert_rotate, full"})
     episodes: int = num(MISSING, gt=0, le=MAX_ENVS, doc="E, per seed")
     seeds: int = num(MISSING, gt=0, le=64, doc="S")
 

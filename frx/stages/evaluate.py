@@ -319,8 +319,8 @@ def stage(job) -> dict:
     prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
                                                    *(q for _, _, ins in methods.values() for q in ins)}}
     partial, term_dir = job.out / "partial.json", job.out / "terminals"
-    try:
-        kept = json.loads(partial.read_text()) if partial.exists() else {}
+    try:  # --force measures everything again
+        kept = json.loads(partial.read_text()) if partial.exists() and not job.force else {}
     except json.JSONDecodeError:
         kept = {}
     results, scores = {}, {}

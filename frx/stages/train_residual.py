@@ -221,8 +221,8 @@ def stage(jobs: list) -> list[dict]:
         runs.append(PhaseRun(job.k - 1, job.path(f"base/phase_{job.k}"), state_io.load(job.path(bank(job.k))),
                              job.out, shaping_params, foresight))
     r = cfg.residual
-    ms = run(job.task, runs, build.flow_config(cfg), build.ppo_config(cfg), int(r.warmup_iters), int(r.iters),
-             float(r.alpha), int(cfg.seed), build.net_sizes(cfg), int(r.bank_size),
+    ms = run(jobs[0].task, runs, build.flow_config(cfg), build.ppo_config(cfg), int(r.warmup_iters),
+             int(r.iters), float(r.alpha), int(cfg.seed), build.net_sizes(cfg), int(r.bank_size),
              shaping=fit_predictor.shaping(net_p), checkpoint_every=int(r.checkpoint_every))
     for job, m in zip(jobs, ms, strict=True):
         print(f"train-residual phase {job.k} -> {job.out}: {m['samples']} samples, "

@@ -1,0 +1,37 @@
+"""The typed config: the schema declares every key once, the presets only set values, and the
+optional Warp backend of mujoco-mjx prints nothing."""
+
+import subprocess
+import sys
+
+import pytest
+from omegaconf import OmegaConf
+
+from frx import config, schema
+
+
+@pytest.mark.parametrize("scale", config.known("scale"))
+def test_every_preset_sets_only_schema_keys_and_leaves_none_missing(scale):
+    cfg = config.load("wrench", [f"scale={scale}"])
+    assert cfg.scale_name == scale and not OmegaConf.missing_keys(cfg)
+    assert set(config._leaves(cfg)) == set(schema.fields())
+
+
+def test_every_key_has_a_type_the_errors_can_name():
+    for key, f in schema.fields().items():
+        assert not schema.type_phrase(f).startswith("a value of type"), key
+
+
+def test_bounds_name_the_side_that_is_violated():
+    fields = schema.fields()
+    assert schema.violation(fields["demos.episodes"], -4) == "> 0"
+    assert schema.violation(fields["demos.episodes"], 10**6) == f"<= {schema.MAX_ENVS}"
+    assert schema.violation(fields["seed"], 2**40) == "an integer <= 2147483647"
+    assert schema.violation(fields["residual.lstm"], [8, 0]) == "> 0"
+    assert schema.violation(fields["residual.alpha"], 0.5) is None
+
+
+def test_importing_mjx_prints_no_warp_notice():
+    r = subprocess.run([sys.executable, "-c", "import frx.sim.wrench_task"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "warp" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr
