@@ -4,9 +4,11 @@ scale_name: smoke
 demos:
   episodes: 4
   batch: 4
-# Shorter phases and tiny frames: the expert still finishes (it needs ~50/30/40 steps).
+# Shorter phases and tiny frames: the expert still finishes. On session 9's 2-core CPU it
+# needed 37-40 / 48-54 / 61-63 steps (XLA:CPU's rounding differs between CPUs, and contacts
+# amplify it); ROTATE's former 60 cut both rotations 1-3 steps short. Total stays 200.
 task:
-  horizons: [80, 60, 60]
+  horizons: [60, 60, 80]
 camera:
   height: 16
   width: 16
