@@ -128,9 +128,11 @@ def status(ctx: typer.Context, run_dir: Path = typer.Argument(..., help="a run d
     typer.echo(json.dumps(rs, indent=2) if as_json else stage.table(rs))
 
 
-def _plan(name: str, plan: list[list[str]], ctx: typer.Context, config: str, debug: bool, plan_only: bool,
+def _plan(name: str, plan, ctx: typer.Context, config: str, debug: bool, plan_only: bool,
           isolate: bool, clock_file: str | None = None) -> None:
+    """Run `plan(cfg)`'s stage commands (one process unless `isolate`)."""
     cfg = _setup(config, ctx.args, debug)  # fail on a bad override before any stage starts
+    plan = plan(cfg)
     t0 = time.time()
     clock = None
     if clock_file and not plan_only:
@@ -158,7 +160,7 @@ def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
              plan_only: bool = PLAN, isolate: bool = ISOLATE) -> None:
     """Backward foresight induction (Algorithm 1), k = K..1, through the stage artifacts.
     Re-running it after completion does no work; an interrupted stage resumes."""
-    _plan("backward", pipeline.backward_plan(), ctx, config, debug, plan_only, isolate)
+    _plan("backward", lambda cfg: pipeline.backward_plan(), ctx, config, debug, plan_only, isolate)
 
 
 @app.command("reproduce", context_settings=_EXTRA)
@@ -167,8 +169,8 @@ def reproduce(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
     """From an empty run directory to the report (what `make reproduce` runs): demos, bases,
     constant-reward residuals, evaluate, backward, evaluate, report. Finished stages are
     skipped and an interrupted one resumes, so a run cut by a time limit goes on where it stopped."""
-    _plan("reproduce", pipeline.reproduce_plan(), ctx, config, debug, plan_only, isolate,
-          "reproduce_times.json")
+    _plan("reproduce", lambda cfg: pipeline.reproduce_plan(grouped=bool(cfg.residual.grouped)), ctx,
+          config, debug, plan_only, isolate, "reproduce_times.json")
 
 
 def run_cli(args: list[str]) -> int:

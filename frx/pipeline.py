@@ -223,13 +223,14 @@ def backward_plan(n: int = K) -> list[list[str]]:
     return [node.args() for node in UPSTREAM + algorithm1(n)]
 
 
-def reproduce_plan(n: int = K) -> list[list[str]]:
+def reproduce_plan(n: int = K, grouped: bool = True) -> list[list[str]]:
     """`make reproduce` as stage commands: demos, bases, the constant-reward baseline of every
-    phase in one program, a first evaluation (base and residual rows, kept in eval/partial.json
-    so the second pass only adds the foresight rows), backward foresight induction, the full
-    evaluation and the report."""
-    constant = ["train-residual", "--phase", ",".join(map(str, range(1, n + 1))), "reward=constant"]
-    return ([node.args() for node in UPSTREAM] + [constant, ["evaluate"]]
+    phase (in one program where `grouped`: residual.grouped), a first evaluation (base and
+    residual rows, kept in eval/partial.json so the second pass only adds the foresight rows),
+    backward foresight induction, the full evaluation and the report."""
+    constant = ([["train-residual", "--phase", ",".join(map(str, range(1, n + 1))), "reward=constant"]]
+                if grouped else [Node("train-residual", k, "constant").args() for k in range(1, n + 1)])
+    return ([node.args() for node in UPSTREAM] + constant + [["evaluate"]]
             + [node.args() for node in algorithm1(n)[1:]] + [["evaluate"], ["report"]])
 
 

@@ -113,6 +113,10 @@ class Residual:
     bank_size: int = num(MISSING, gt=0, le=1_000_000, doc="start states per phase (resampled)")
     warmup_iters: int = num(MISSING, ge=0, le=100_000, doc="critic-only iterations")
     iters: int = num(MISSING, gt=0, le=100_000, doc="joint iterations")
+    # `frx reproduce` trains the constant residuals of all phases as one program (a wider batch:
+    # faster on a GPU); false trains them one after another in the program the foresight
+    # residuals use, which on the CPU saves a whole compile.
+    grouped: bool = True
 
 
 @dataclass

@@ -48,4 +48,7 @@ def test_plans_come_from_the_graph():
     reproduce = pipeline.reproduce_plan()
     assert reproduce[2] == ["train-residual", "--phase", "1,2,3", "reward=constant"]
     assert reproduce[4:-2] == backward[3:] and reproduce[-2:] == [["evaluate"], ["report"]]
+    one_by_one = pipeline.reproduce_plan(grouped=False)
+    assert one_by_one[2:5] == [["train-residual", "--phase", str(k), "reward=constant"] for k in (1, 2, 3)]
+    assert one_by_one[5:] == reproduce[3:]
     assert {" ".join(a) for a in backward} <= {n.command for n in pipeline.graph()}

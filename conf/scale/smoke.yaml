@@ -29,6 +29,7 @@ residual:
   iters: 1
   lstm: [8, 8]
   mlp: [16]
+  grouped: false        # reproduce: one PPO program for all residuals (the CPU compiles it once)
 ppo:
   num_envs: 2
   rollout_len: 3
