@@ -282,7 +282,7 @@ class WrenchTask:
         return EnvState(
             data=data, variant=variant, bolt_pos=bolt_pos, phase=zero_i, phase_step=zero_i,
             final_phase=jp.asarray(ROTATE, jp.int32), target_pos=target_pos,
-            target_quat=target_quat, gripper=jp.asarray(-1.0), nut_angle0=nut_angle,
+            target_quat=target_quat, gripper=jp.asarray(-1.0, jp.float32), nut_angle0=nut_angle,
             done=jp.asarray(False), success=jp.asarray(False), nan_resets=zero_i, key=k_next,
             diverged=jp.asarray(False))
 
