@@ -87,7 +87,7 @@ def test_train_base(run_dir):
 
 def test_ablate_base_rows_come_from_training_starts(run_dir):
     # The trained base's rows alone (no variant to train): the recipe and its raw weights.
-    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants={}")
+    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[]")
     a = json.loads((run_dir / "ablate_base" / "ablation.json").read_text())
     assert set(a["success"]) == {"recipe", "no_ema"} and a["phases"] == ["grasp", "insert", "rotate"]
     assert a["split"].startswith("training starts")

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from frx import build
 from frx.sim import state_io
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 from frx.stages import evaluate as ev
@@ -60,7 +61,7 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
     `include_base` adds the trained base's rows (recipe and no_ema) from run_dir/base."""
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    flow = tb.flow_config(cfg)
+    flow = build.flow_config(cfg)
     recipe = tb.Recipe.from_config(cfg.base)
     policy = tb.make_policy(flow)
     rows: dict[str, dict] = {}
@@ -78,7 +79,7 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
     else:
         t_train = 0.0
 
-    net = ev.residual_net(tuple(cfg.residual.lstm), tuple(cfg.residual.mlp))
+    net = build.residual_net(cfg)
     rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
     d = run_dir / "demos"
     banks = {GRASP: state_io.load(d / "start_grasp.npz"), INSERT: state_io.load(d / "start_insert.npz"),
@@ -110,3 +111,18 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
     (out_dir / "ablation.md").write_text("\n".join(lines) + f"\n\n{episodes} episodes per cell, training "
                                          "oracle starts and keys.\n")
     return out
+
+
+def stage(job) -> dict:
+    """`frx ablate-base` (frx.pipeline; untracked: an analysis, like bench and coupling)."""
+    from omegaconf import OmegaConf
+
+    cfg = job.cfg
+    variants = {v["name"]: {k: x for k, x in v.items() if k != "name"}
+                for v in OmegaConf.to_container(cfg.ablate.variants, resolve=True)}
+    out = run(job.task, state_io.load(job.path("demos/demos.npz")), job.run_dir, cfg, variants,
+              int(cfg.ablate.episodes), job.out, tuple(int(p) - 1 for p in cfg.ablate.phases),
+              bool(cfg.ablate.include_base))
+    print((job.out / "ablation.md").read_text())
+    print(f"ablate-base: trained in {out['train_s']:.1f}s, {out['wall_time_s']:.1f}s in all")
+    return {}

@@ -50,12 +50,6 @@ def make_policy(flow: FlowConfig) -> FlowPolicy:
     return FlowPolicy(BaseEncoder, flow)
 
 
-def flow_config(cfg) -> FlowConfig:
-    b = cfg.base
-    return FlowConfig(horizon=int(b.horizon), hidden=int(b.hidden), depth=int(b.depth),
-                      steps=int(b.flow_steps))
-
-
 @dataclasses.dataclass(frozen=True)
 class Recipe:
     """One policy's training recipe. `ema`, `shift` and `normalize` may differ inside a group."""
@@ -298,6 +292,8 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
     out_dir/<name>/ (params = EMA weights + normalisation, params_raw = the weights without
     EMA, loss.csv, metrics.json)."""
     t0 = time.time()
+    from frx.build import flow_config
+
     flow, recipe = flow_config(cfg), Recipe.from_config(cfg.base)
     arrays = demo_arrays(demos)
     table, rows = frame_table(demos)
@@ -323,6 +319,19 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
     out["wall_time_s"] = time.time() - t0
     (out_dir / "metrics.json").write_text(json.dumps(out, indent=2))
     return out
+
+
+def stage(job) -> dict:
+    """The pipeline's entry (frx.pipeline): the demos in, the four policies out."""
+    from frx.sim import state_io
+
+    m = run(job.task, state_io.load(job.path("demos/demos.npz")), job.cfg, job.out)
+    for name, pm in m["policies"].items():
+        print(f"train-base {name}: {pm['samples']} samples, {pm['steps']} steps, final loss "
+              f"{pm['final_loss']:.4f}")
+    print(f"train-base: {m['frames']} demo frames rendered in {m['render_s']:.1f}s, "
+          f"{m['wall_time_s']:.1f}s in all")
+    return {name: {"final_loss": pm["final_loss"]} for name, pm in m["policies"].items()}
 
 
 def load_policy(task: WrenchTask, flow: FlowConfig, path: Path, which: str = "params"):
