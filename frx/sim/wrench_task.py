@@ -43,6 +43,50 @@ def full_precision(fn):
 
 PHASE_NAMES = ("grasp", "insert", "rotate")
 
+# The contact pairs (geom names, as in the XML's <contact>) each phase's model keeps. Every pair
+# is computed every substep whether touching or not (4 slots per pair, ~all of the physics cost),
+# so a phase that cannot touch a pair should not pay for it. Chosen from the C-engine census of
+# the expert's contacts per phase (NOTES.md, session 9) and the geometry:
+# - GRASP never reaches the nut: the wrench starts >= 10 cm from it and the phase ends as soon as
+#   the handle is lifted 12 mm clear of the holder.
+# - INSERT and ROTATE start with the wrench held and lifted clear of the holder, and work 3 cm
+#   above the table at the nut; the holder cradles and the table are out of their reach.
+# Chained episodes (evaluation from reset, demos, consecutive rows) keep all pairs.
+_HAND_HANDLE = (("finger_l", "handle"), ("finger_r", "handle"), ("tooth_l", "handle"),
+                ("tooth_r", "handle"), ("cap_l", "handle"), ("cap_r", "handle"))
+_HOLDER_TABLE = (("handle", "cradle_a"), ("handle", "cradle_b"), ("handle", "table"),
+                 ("finger_l", "table"), ("finger_r", "table"))
+_JAWS_NUT = tuple((j, g) for j in ("jaw_l", "jaw_r", "jaw_back") for g in ("flange",)) + tuple(
+    (j, f"nut_{t}{i}") for t in ("", "t") for j in ("jaw_l", "jaw_r") for i in range(3))
+PHASE_PAIRS: dict[int, tuple[tuple[str, str], ...]] = {
+    0: _HAND_HANDLE + _HOLDER_TABLE,
+    1: _HAND_HANDLE + _JAWS_NUT,
+    2: _HAND_HANDLE + _JAWS_NUT,
+}
+
+
+def build_mj_model(pairs: tuple[tuple[str, str], ...] | None = None) -> mujoco.MjModel:
+    """The scene's MjModel, with only `pairs` of its <contact> pairs when given (None: all).
+    Removing pairs changes no body, joint, geom or actuator, so qpos/qvel/ctrl layouts, geom ids
+    and the renderer's view are those of the full model."""
+    if pairs is None:
+        return mujoco.MjModel.from_xml_path(str(ASSET))
+    spec = mujoco.MjSpec.from_file(str(ASSET))
+    keep = {frozenset(p) for p in pairs}
+    names = {frozenset((p.geomname1, p.geomname2)) for p in spec.pairs}
+    missing = keep - names
+    if missing:
+        raise ValueError(f"contact pairs not in {ASSET.name}: {sorted(map(sorted, missing))}")
+    for p in list(spec.pairs):
+        if frozenset((p.geomname1, p.geomname2)) not in keep:
+            spec.delete(p)
+    return spec.compile()
+
+# mjx.Data fields (under `_impl`) whose shapes depend on the contact pairs; the rest of a state
+# means the same in every phase model.
+_CONTACT_FIELDS = ("ne", "nf", "nl", "nefc", "ncon", "contact", "efc_type", "efc_J", "efc_pos",
+                   "efc_margin", "efc_frictionloss", "efc_D", "efc_aref", "efc_force")
+
 
 @dataclasses.dataclass(frozen=True)
 class TaskConfig:
@@ -134,10 +178,15 @@ def _hex_box_sizes(af: float, height: float) -> np.ndarray:
 class WrenchTask:
     """Static part of the task: the compiled MJX model, per-variant geometry and indices."""
 
-    def __init__(self, config: TaskConfig | None = None, camera: CameraConfig | None = None):
+    def __init__(self, config: TaskConfig | None = None, camera: CameraConfig | None = None,
+                 contact_phase: int | None = None):
+        """`contact_phase` k: the model keeps only PHASE_PAIRS[k] (a phase's training env);
+        None: all pairs (anything that chains phases). See `for_phase`."""
         self.config = config or TaskConfig()
         self.camera_config = camera or CameraConfig()
-        self.mj_model = mujoco.MjModel.from_xml_path(str(ASSET))
+        self.contact_phase = contact_phase
+        self.pairs = None if contact_phase is None else PHASE_PAIRS[int(contact_phase)]
+        self.mj_model = build_mj_model(self.pairs)
         m = self.mj_model
         name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
         G, B, J, C = (mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_BODY,
@@ -214,9 +263,53 @@ class WrenchTask:
     def model_of(self, state: EnvState) -> mjx.Model:
         return self.model_for(state.variant, state.bolt_pos)
 
+    def for_phase(self, phase: int | None) -> WrenchTask:
+        """The same task whose model has only phase `phase`'s contact pairs (None: all pairs).
+        One object per pair list (cached on the full task), so its compiled programs are shared
+        like this task's; INSERT and ROTATE, which keep the same pairs, share one."""
+        full = self._full_task()
+        pairs = None if phase is None else PHASE_PAIRS[int(phase)]
+        if pairs is None:
+            return full
+        cache = full.__dict__.setdefault("_phase_tasks", {})
+        if pairs not in cache:
+            first = min(k for k, v in PHASE_PAIRS.items() if v == pairs)
+            t = self if self.pairs == pairs else WrenchTask(self.config, self.camera_config, first)
+            t.__dict__["_full"] = full
+            cache[pairs] = t
+        return cache[pairs]
+
+    def _full_task(self) -> WrenchTask:
+        if self.contact_phase is None:
+            return self
+        if "_full" not in self.__dict__:
+            self.__dict__["_full"] = WrenchTask(self.config, self.camera_config)
+        return self.__dict__["_full"]
+
+    @property
+    def contact_slots(self) -> int:
+        """Contact slots per env (what each substep computes, touching or not)."""
+        return int(mjx.make_data(self.mjx_model)._impl.contact.dist.shape[0])
+
+    def adopt(self, state: EnvState, like: EnvState | None = None) -> EnvState:
+        """`state` (single or batched, from any phase model of this task) in this model's data
+        layout: the contact and constraint arrays, which every step recomputes, are taken from
+        `like` (a state of this model) or zeroed; everything else is kept. jit-able."""
+        src = state.data._impl
+        if like is None:
+            tmpl = mjx.make_data(self.mjx_model)._impl
+            batch = state.phase.shape
+            tmpl = jax.tree.map(lambda x: jp.broadcast_to(x, batch + x.shape), tmpl)
+        else:
+            tmpl = like.data._impl
+        impl = tmpl.replace(**{f.name: getattr(src, f.name) for f in dataclasses.fields(src)
+                               if f.name not in _CONTACT_FIELDS})
+        return state.replace(data=state.data.replace(_impl=impl))
+
     def to_mujoco(self, state: EnvState) -> tuple[mujoco.MjModel, mujoco.MjData]:
-        """The same single env in MuJoCo's C engine (the reference in tests and for debugging)."""
-        m = mujoco.MjModel.from_xml_path(str(ASSET))
+        """The same single env in MuJoCo's C engine (the reference in tests and for debugging),
+        with this task's contact pairs."""
+        m = build_mj_model(self.pairs)
         v = int(state.variant)
         m.geom_size[:] = self.variant_geom_size[v]
         m.geom_pos[:] = self.variant_geom_pos[v]
