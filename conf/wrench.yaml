@@ -10,6 +10,11 @@ run_dir: runs/wrench
 phase: 1          # 1..3: GRASP, INSERT, ROTATE
 seed: 0
 reward: constant  # train-residual: constant (beta) or foresight (beta * p_phi)
+# Contact pairs of single-phase rollouts (train-residual, collect-terminals, label-rollouts):
+# phase = only the pairs that phase can touch (WrenchTask.for_phase; fewer contacts, cheaper
+# physics, one more compiled program per phase model); full = all 26. Anything that chains
+# phases (collect-demos, evaluate) always uses all of them.
+contacts: phase
 
 task:
   substeps: 10
@@ -24,6 +29,7 @@ camera:
 
 bench:           # `frx bench` / `make bench`; batch sizes and steps come from the scale preset
   render_only: false  # skip the physics-only rows
+  phases: false       # also each phase's training env (its own contact pairs: GRASP, INSERT+ROTATE)
   bounds_batch: 0     # > 0: also time physics with solver work / contacts removed at this batch
   scaling_per_device: 0  # > 0: weak scaling over 1, 2, 4, ... devices with this many envs each
   policy_batch: 0   # > 0: also time the residual env (cameras + base policy) at this batch

@@ -54,12 +54,15 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: lis
             "devices": len(devices) if devices is not None else 1}
 
 
-def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1) -> dict:
+def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1,
+                        contacts: str = "full") -> dict:
     """Control steps/s of the residual env with a zero residual: both cameras every step, the
     base policy re-planning its H-step chunks (flow sampling), the frozen wrist features, and
     finished episodes restarting from a bank. Untrained base params: the cost is the same.
     `groups` > 1: that many phase runs of `batch` envs stepped as one batch (how
-    train-residual trains several phases at once); steps/s counts all groups x batch envs."""
+    train-residual trains several phases at once); steps/s counts all groups x batch envs.
+    Group g is phase g % 3; `contacts="phase"` steps each on its phase model, as train-residual
+    does with `contacts=phase`."""
     from frx.policies.encoder import wrist_trunk_params
     from frx.rl.residual_env import ResidualContext, make_env, stack_contexts
     from frx.sim import state_io
@@ -73,7 +76,8 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
     params = jax.jit(policy.init)(key, obs)
     ctx = stack_contexts([ResidualContext(params, wrist_trunk_params(params), bank,
                                           jp.asarray(g % 3, jp.int32)) for g in range(groups)])
-    env = make_env(task, policy, batch, alpha=0.1, groups=groups)
+    phase_tasks = tuple(task.for_phase(g % 3) for g in range(groups)) if contacts == "phase" else None
+    env = make_env(task, policy, batch, alpha=0.1, groups=groups, phase_tasks=phase_tasks)
     zero = jp.zeros((groups, batch, 7))
 
     @jax.jit
@@ -96,7 +100,8 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
     jax.block_until_ready(compiled(state, jax.random.PRNGKey(1))[1])
     dt = time.perf_counter() - t0
     return {"batch": batch, "groups": groups, "steps": steps, "compile_s": compile_s, "seconds": dt,
-            "steps_per_s": groups * batch * steps / dt, "device": str(jax.devices()[0])}
+            "steps_per_s": groups * batch * steps / dt, "device": str(jax.devices()[0]),
+            "contacts": contacts}
 
 
 def scaling(task: WrenchTask, per_device: int, steps: int, render: bool) -> list[dict]:
@@ -142,5 +147,4 @@ def bounds(task: WrenchTask, batch: int, steps: int) -> list[dict]:
 
 
 def contacts_per_env(task: WrenchTask) -> int:
-    state = jax.jit(task.reset)(jax.random.PRNGKey(0))
-    return int(state.data.contact.dist.shape[0])
+    return task.contact_slots

@@ -84,6 +84,22 @@ def make_task(cfg):
                               cast=str(cfg.camera.get("cast", "auto"))))
 
 
+def model_name(task) -> str:
+    """'full', or the phases whose model `task` is (e.g. 'insert+rotate')."""
+    from frx.sim.wrench_task import PHASE_NAMES, PHASE_PAIRS
+
+    if task.contact_phase is None:
+        return "full"
+    return "+".join(PHASE_NAMES[k] for k, v in PHASE_PAIRS.items() if v == task.pairs)
+
+
+def contact_task(cfg, phase: int):
+    """The task whose model steps a rollout of phase `phase` (0-based) alone: that phase's
+    contact pairs only with `contacts=phase`, all pairs with `contacts=full`."""
+    task = make_task(cfg)
+    return task.for_phase(phase) if cfg.contacts == "phase" else task
+
+
 @functools.cache
 def _task(task_config, camera_config):
     from frx.sim.wrench_task import WrenchTask
@@ -162,13 +178,21 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
 
     task = make_task(cfg)
     rows = []
-    typer.echo(f"{'batch':>6} {'render':>6} {'steps/s':>12} {'compile s':>10}")
-    for render in [False, True][int(bool(cfg.bench.get("render_only", False))):]:
-        for b in cfg.bench.batch_sizes:
-            r = measure(task, int(b), int(cfg.bench.steps), render)
-            rows.append(r)
-            typer.echo(f"{r['batch']:>6} {str(r['render']):>6} {r['steps_per_s']:>12.0f} "
-                       f"{r['compile_s']:>10.1f}")
+    # bench.phases: each phase's training env (its own contact pairs) beside the full task's.
+    models = [("full", task)]
+    for k in range(3) if cfg.bench.get("phases", False) else ():
+        t = task.for_phase(k)
+        if all(t is not u for _, u in models):
+            models.append((model_name(t), t))
+    typer.echo(f"{'model':>14} {'contacts':>8} {'batch':>6} {'render':>6} {'steps/s':>12} {'compile s':>10}")
+    for name, t in models:
+        for render in [False, True][int(bool(cfg.bench.get("render_only", False))):]:
+            for b in cfg.bench.batch_sizes:
+                r = measure(t, int(b), int(cfg.bench.steps), render)
+                r.update(model=name, contacts_per_env=t.contact_slots)
+                rows.append(r)
+                typer.echo(f"{name:>14} {t.contact_slots:>8} {r['batch']:>6} {str(r['render']):>6} "
+                           f"{r['steps_per_s']:>12.0f} {r['compile_s']:>10.1f}")
     import jax
 
     typer.echo(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}")
@@ -185,11 +209,12 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
         from frx.stages.train_base import make_policy
 
         r = measure_policy_loop(task, make_policy(_flow(cfg)), int(cfg.bench.policy_batch),
-                                int(cfg.bench.steps), int(cfg.bench.get("policy_groups", 1)))
+                                int(cfg.bench.steps), int(cfg.bench.get("policy_groups", 1)),
+                                contacts=str(cfg.contacts))
         result["policy_loop"] = r
         typer.echo(f"with the base policy in the loop (residual env, zero residual), {r['groups']} "
-                   f"group(s) x {r['batch']} envs: {r['steps_per_s']:.0f} steps/s "
-                   f"(compile {r['compile_s']:.1f} s)")
+                   f"group(s) x {r['batch']} envs, contacts={r['contacts']}: {r['steps_per_s']:.0f} "
+                   f"steps/s (compile {r['compile_s']:.1f} s)")
     if cfg.bench.get("scaling_per_device"):
         from frx.bench import scaling
 
@@ -311,7 +336,7 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     shaping = fit_predictor.shaping(net_p)
     foresight = cfg.reward == "foresight"
     keys = ["task", "camera", "base", "residual", "ppo", "reward", "phase", "seed", "foresight.token",
-            "foresight.heads"]
+            "foresight.heads", "contacts"]
     pending = []  # (cfg, output dir, inputs, PhaseRun) of the phases not up to date
     for c in cfgs:
         k = int(c.phase) - 1
@@ -340,7 +365,7 @@ def train_residual(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     r = cfg.residual
     ms = stage.run(make_task(cfg), [p[3] for p in pending], _flow(cfg), _ppo(cfg), int(r.warmup_iters),
                    int(r.iters), float(r.alpha), int(cfg.seed), _net_sizes(cfg), int(r.bank_size),
-                   shaping=shaping, checkpoint_every=int(r.checkpoint_every))
+                   shaping=shaping, checkpoint_every=int(r.checkpoint_every), contacts=str(cfg.contacts))
     for (c, out, inputs, job), m in zip(pending, ms, strict=True):
         typer.echo(f"train-residual phase {job.phase + 1} -> {out}: {m['samples']} samples, "
                    f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
@@ -431,11 +456,11 @@ def collect_terminals(ctx: typer.Context, config: str = CONFIG, debug: bool = DE
     _need(bank_path, "collect-demos", run_dir)
     out, t0 = run_dir / "terminals" / f"phase_{k}", time.time()
     keys = ["task", "camera", "base", "residual.alpha", "foresight.terminals", "foresight.batch",
-            "foresight.max_batches", "foresight.top_up_with_expert", "phase", "seed"]
+            "foresight.max_batches", "foresight.top_up_with_expert", "phase", "seed", "contacts"]
     inputs = _base_params(run_dir) + [bank_path]
     if _fresh(cfg, "collect-terminals", out, keys, inputs, force):
         return
-    task = make_task(cfg)
+    task = contact_task(cfg, k - 1)  # its rollouts end with phase k
     bases, net, make_rollout = _rollout_parts(cfg, task, run_dir)
     top_up = state_io.load(run_dir / "demos" / f"{names[k]}.npz") if f.top_up_with_expert else None
     m = stage.run(task, make_rollout(int(f.batch)), chained(bases, None, task, net), state_io.load(bank_path),
@@ -468,12 +493,13 @@ def label_rollouts(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
     _need(residual_dir(run_dir, reward, k + 1) / "params", f"train-residual --phase {k + 1} reward={reward}",
           run_dir)
     out, t0 = run_dir / "labels" / f"phase_{k}", time.time()
-    keys = ["task", "camera", "base", "residual", "foresight.k_rep", "foresight.label_batch", "phase", "seed"]
+    keys = ["task", "camera", "base", "residual", "foresight.k_rep", "foresight.label_batch", "phase", "seed",
+            "contacts"]
     inputs = _base_params(run_dir) + [tdir / "terminals.npz",
                                       residual_dir(run_dir, reward, k + 1) / "params"]
     if _fresh(cfg, "label-rollouts", out, keys, inputs, force):
         return
-    task = make_task(cfg)
+    task = contact_task(cfg, k)  # its rollouts are phase k + 1 alone (0-based k)
     bases, net, make = _rollout_parts(cfg, task, run_dir)
     residuals = [zero_residual(task, net)] * 3
     residuals[k] = load_residual(task, net, run_dir, reward, k + 1)

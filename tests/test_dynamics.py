@@ -1,4 +1,4 @@
-"""MJX step vs MuJoCo's C engine, determinism, and NaN recovery."""
+"""MJX step vs MuJoCo's C engine, determinism, NaN recovery, and the per-phase contact models."""
 
 import functools
 
@@ -20,14 +20,15 @@ def _program(task):
 
     def body(s, _):
         s2 = b.step_batch(s, jax.vmap(expert.act)(s))
-        return s2, (s2.data.qpos, s2.data.ctrl)
+        return s2, (s2.data.qpos, s2.data.ctrl, s2)
 
-    return jax.jit(lambda s: jax.lax.scan(body, s, None, length=STEPS))
+    return jax.jit(lambda s: jax.lax.scan(body, task.adopt(s), None, length=STEPS))
 
 
 def _rollout(task, seed):
     s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(seed), ENVS))
-    return s0, _program(task)(s0)
+    final, (qpos, ctrl, _) = _program(task)(s0)
+    return s0, (final, (qpos, ctrl))
 
 
 def test_mjx_matches_c_engine_over_100_expert_steps(task):
@@ -73,3 +74,81 @@ def test_nan_env_is_reset_and_counted_others_untouched(task):
     # The healthy env is untouched, bit for bit, over all 100 steps.
     np.testing.assert_array_equal(np.asarray(q[:, 0]), np.asarray(q_clean[:, 0]))
     assert int(clean_final.nan_resets[1]) == 0
+
+
+def _phase_of(states):
+    return np.asarray(states.phase)  # [T, ENVS]
+
+
+def _first(phases, k):
+    """Per env, the first control step whose state is in phase k."""
+    return [int(np.argmax(phases[:, e] == k)) for e in range(phases.shape[1])]
+
+
+def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
+    """WrenchTask.for_phase: the GRASP model (11 of 26 pairs) from the same resets, and the
+    INSERT+ROTATE model (21 pairs) from the full run's INSERT starts, follow the full model's
+    expert trajectory through their phases: same phase switches, same poses."""
+    s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(4), ENVS))
+    _, (q_full, _, full) = _program(task)(s0)
+    ph = _phase_of(full)
+    t_ins, t_rot = _first(ph, 1), _first(ph, 2)
+    assert all(0 < a < b < STEPS - 10 for a, b in zip(t_ins, t_rot, strict=True)), (t_ins, t_rot)
+    q_full = np.asarray(q_full)
+    w, n = task.idx.wrench_qpos, task.idx.nut_qpos
+
+    grasp_task = task.for_phase(0)
+    assert grasp_task.contact_slots == 44 and task.contact_slots == 104
+    _, (q_g, _, g) = _program(grasp_task)(s0)
+    # GRASP ends (the wrench lifted clear) at the same control step on both models ...
+    assert _first(_phase_of(g), 1) == t_ins
+    # ... with the hand and the wrench where the full model has them.
+    err_g = max(np.abs(np.asarray(q_g)[:t_ins[e], e] - q_full[:t_ins[e], e]).max() for e in range(ENVS))
+    assert err_g < 1e-3, err_g
+
+    ins_task = task.for_phase(1)
+    assert ins_task is task.for_phase(2) and ins_task.contact_slots == 84
+    starts = jax.tree.map(lambda x: jp.stack([x[t_ins[e], e] for e in range(ENVS)]), full)
+    _, (q_i, _, i) = _program(ins_task)(starts)
+    q_i, ph_i = np.asarray(q_i), _phase_of(i)
+    # Model step j follows full step t_ins + 1 + j. INSERT completes at the same step ...
+    assert [int(np.argmax(ph_i[:, e] == 2)) + t_ins[e] + 1 for e in range(ENVS)] == t_rot
+    for e in range(ENVS):
+        span = STEPS - t_ins[e] - 1
+        dq = np.abs(q_i[:span, e] - q_full[t_ins[e] + 1:, e])
+        # ... and the wrench follows through INSERT and into ROTATE within 1 mm, the nut within
+        # 0.01 rad (both models are the same physics while no removed pair touches).
+        assert dq[:, w:w + 3].max() < 1e-3, (e, dq[:, w:w + 3].max())
+        assert dq[:, n].max() < 1e-2, (e, dq[:, n].max())
+    # The nut really turned in that window (ROTATE ran), on both models alike.
+    turned = q_full[-1, :, n] - np.asarray([q_full[t, e, n] for e, t in enumerate(t_rot)])
+    assert (turned > 0.05).all(), turned
+
+
+def test_phase_models_are_the_full_physics_in_the_c_engine(task):
+    """C engine, same controls: a phase model's trajectory is the full model's bit for bit while
+    no removed pair touches (the expert never makes them touch: the census in NOTES.md)."""
+    s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(4), ENVS))
+    _, (_, ctrl, full) = _program(task)(s0)
+    ph = _phase_of(full)
+    for k, t0 in ((0, 0), (1, _first(ph, 1)[0])):
+        start = jax.tree.map(lambda x, t=t0: x[t, 0], full) if k else jax.tree.map(lambda x: x[0], s0)
+        (m_f, d_f), (m_p, d_p) = task.to_mujoco(start), task.for_phase(k).to_mujoco(start)
+        assert m_p.npair == (11 if k == 0 else 21) and m_f.npair == 26
+        removed = [p for p in range(m_f.npair)
+                   if {m_f.pair_geom1[p], m_f.pair_geom2[p]} not in
+                   [{m_p.pair_geom1[q], m_p.pair_geom2[q]} for q in range(m_p.npair)]]
+        removed_geoms = [{m_f.pair_geom1[p], m_f.pair_geom2[p]} for p in removed]
+        end = _first(ph, 1)[0] if k == 0 else STEPS - 1
+        touched, err = 0, 0.0
+        for t in range(t0 + (1 if k else 0), end):
+            for d in (d_f, d_p):
+                d.ctrl[:] = np.asarray(ctrl[t, 0])
+            for _ in range(task.config.substeps):
+                mujoco.mj_step(m_f, d_f)
+                mujoco.mj_step(m_p, d_p)
+                touched += sum({d_f.contact[c].geom1, d_f.contact[c].geom2} in removed_geoms
+                               for c in range(d_f.ncon))
+            err = max(err, float(np.abs(d_f.qpos - d_p.qpos).max()))
+        assert touched == 0
+        assert err == 0.0, (k, err)

@@ -19,7 +19,8 @@ import mujoco
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-jax.config.update("jax_compilation_cache_dir", os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
+jax.config.update("jax_compilation_cache_dir",
+                  os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
 from frx.sim import robot  # noqa: E402  (after sys.path)
 from frx.sim.expert import Expert, Perturbation  # noqa: E402
 from frx.sim.wrench_task import PHASE_NAMES, WrenchTask, build_mj_model  # noqa: E402

@@ -7,6 +7,10 @@ demos:
 # Shorter phases and tiny frames: the expert still finishes (it needs ~50/30/40 steps).
 task:
   horizons: [80, 60, 60]
+# The smoke pipeline keeps the one full-model program per stage kind: each phase model is one
+# more MJX compile (~40-100 s on a CPU) and CI is at its time limit. The phase models have their
+# own tests (tests/test_dynamics.py, tests/test_pipeline.py::test_grouped_phase_models...).
+contacts: full
 camera:
   height: 16
   width: 16

@@ -17,6 +17,12 @@ The env is grouped (ppo.make_update's `groups`): G phase runs, each with its own
 (base, bank, phase, predictor), B envs each. The simulator and the cameras step all G x B envs
 as one batch, which keeps a GPU busier than G runs of B; the base and the residual's frozen
 features run per group (vmapped over the context). G = 1 is a single phase.
+
+`phase_tasks` (one WrenchTask per group, static) steps each group's physics on its own phase
+model (`WrenchTask.for_phase`: only the contact pairs that phase can touch). Groups with the same
+model are stepped as one batch (INSERT and ROTATE share theirs); the env state keeps `task`'s
+(the full model's) data layout throughout, so start banks, checkpoints and the grouping of runs
+do not depend on which models step them.
 """
 
 from __future__ import annotations
@@ -112,10 +118,42 @@ def terminal_reward(success: jax.Array, shaping: Shaping | None, params: Any,
     return jp.where(use, jp.where(success, beta * p, 0.0), beta)
 
 
+def grouped_physics(task: WrenchTask, groups: int, num_envs: int,
+                    phase_tasks: tuple[WrenchTask, ...] | None = None) -> Callable:
+    """(state [G, B, ...], action [G, B, 7]) -> next state, `task`'s data layout in and out:
+    one `step_batch` over all G x B envs, or (phase_tasks) one per distinct phase model over the
+    groups it steps, each in that model's layout inside (`WrenchTask.adopt`)."""
+    G, B = groups, num_envs
+    flat = lambda t, n: jax.tree.map(lambda x: x.reshape((n * B,) + x.shape[2:]), t)  # noqa: E731
+    grouped = lambda t, n: jax.tree.map(lambda x: x.reshape((n, B) + x.shape[1:]), t)  # noqa: E731
+    if phase_tasks is None:
+        return lambda es, a: grouped(task.batched.step_batch(flat(es, G), flat(a, G)), G)
+    if len(phase_tasks) != G:
+        raise ValueError(f"{len(phase_tasks)} phase tasks for {G} groups")
+    classes: dict[WrenchTask, list[int]] = {}
+    for g, t in enumerate(phase_tasks):
+        classes.setdefault(t, []).append(g)
+
+    def step(es: EnvState, action: jax.Array) -> EnvState:
+        parts: list = [None] * G
+        for t, gs in classes.items():
+            n, idx = len(gs), np.asarray(gs)
+            sub = flat(jax.tree.map(lambda x: x[idx], es), n)  # noqa: B023
+            out = t.batched.step_batch(t.adopt(sub), flat(action[idx], n))
+            out = grouped(task.adopt(out, like=sub), n)
+            for i, g in enumerate(gs):
+                parts[g] = jax.tree.map(lambda x: x[i], out)  # noqa: B023
+        return jax.tree.map(lambda *x: jp.stack(x), *parts)
+
+    return step
+
+
 def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha: float,
-             shaping: Shaping | None = None, groups: int = 1) -> Env:
+             shaping: Shaping | None = None, groups: int = 1,
+             phase_tasks: tuple[WrenchTask, ...] | None = None) -> Env:
     """The grouped env of `groups` phase runs of `num_envs` envs each (see the module doc)."""
     G, B = groups, num_envs
+    physics = grouped_physics(task, G, B, phase_tasks)
     images = jax.vmap(task.images)
     flat = lambda t: jax.tree.map(lambda x: x.reshape((G * B,) + x.shape[2:]), t)  # noqa: E731
     grouped = lambda t: jax.tree.map(lambda x: x.reshape((G, B) + x.shape[1:]), t)  # noqa: E731
@@ -146,7 +184,7 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
     def step(s: ResidualEnvState, residual: jax.Array, keys: jax.Array):
         k_s, k_b = split2(keys)
         action = s.base_action + alpha * residual
-        nxt = grouped(task.batched.step_batch(flat(s.task), flat(action)))
+        nxt = physics(s.task, action)
         beta = terminal_reward(nxt.success & ~s.task.done, shaping_g, s.ctx.shaping_params,
                                lambda: grouped(images(flat(nxt))), s.ctx.use_shaping)
         done = nxt.done

@@ -48,16 +48,18 @@ class PhaseRun(NamedTuple):
 
 def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, warmup_iters: int,
         iters: int, alpha: float, seed: int, net_sizes: dict, bank_size: int, shaping=None,
-        checkpoint_every: int = 10) -> list[dict]:
+        checkpoint_every: int = 10, contacts: str = "full") -> list[dict]:
     """Train the residuals of `runs` together: one PPO program over len(runs) groups whose
     envs the simulator steps as one batch (ppo.make_update's `groups`). Each run computes what
     it would alone (same keys, own optimiser and losses) and keeps its own curve, checkpoints,
     params and metrics in its `out_dir`, so a run resumes alone or in any group. Runs whose
-    checkpoints stand at different iterations train in separate groups, one after another."""
+    checkpoints stand at different iterations train in separate groups, one after another.
+    `contacts`: "phase" steps each run's physics on its phase model (only the contact pairs
+    that phase can touch; `WrenchTask.for_phase`), "full" on the full model."""
     for r in runs:
         r.out_dir.mkdir(parents=True, exist_ok=True)
     fps = [_fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, r.phase,
-                        bool(r.use_shaping and shaping is not None)) for r in runs]
+                        bool(r.use_shaping and shaping is not None), contacts) for r in runs]
     resumed = [_resume(r.out_dir / "ckpt", fp) for r, fp in zip(runs, fps, strict=True)]
     at = sorted({d for _, d, _ in resumed})
     if len(at) > 1:
@@ -65,7 +67,8 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
         for d in at:
             part = [i for i, (_, done, _) in enumerate(resumed) if done == d]
             for i, m in zip(part, run(task, [runs[i] for i in part], flow, ppo_cfg, warmup_iters, iters,
-                                      alpha, seed, net_sizes, bank_size, shaping, checkpoint_every),
+                                      alpha, seed, net_sizes, bank_size, shaping, checkpoint_every,
+                                      contacts),
                             strict=True):
                 out[i] = m
         return [out[i] for i in range(len(runs))]
@@ -74,7 +77,8 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     names = ", ".join(str(r.phase + 1) for r in runs)
     policy, ctx = group_context(task, runs, flow, bank_size, seed, shaping)
     net = residual_net(**net_sizes)
-    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, G)
+    phase_tasks = tuple(task.for_phase(r.phase) for r in runs) if contacts == "phase" else None
+    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, G, phase_tasks)
     ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * G), env, net, ppo_cfg, ctx, groups=G)
     opt = jax.vmap(tx.init)(ts.params)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
@@ -168,17 +172,21 @@ def _group(g: int, tree):
     return jax.tree.map(lambda x: x[g], tree)
 
 
-def _fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, phase, use_shaping) -> str:
+def _fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, phase, use_shaping,
+                 contacts: str = "full") -> str:
     """Everything that shapes one run's trajectory except the iteration count (extending a run
-    resumes it) and the runs it is grouped with (they do not change it)."""
+    resumes it) and the runs it is grouped with (they do not change it). The contact model
+    only enters when it is the phase's own (so full-model fingerprints are those of before)."""
     return hashlib.sha256(json.dumps(
         [dataclasses.asdict(ppo_cfg), warmup_iters, alpha, seed, net_sizes, bank_size, phase,
-         use_shaping], sort_keys=True, default=str).encode()).hexdigest()[:16]
+         use_shaping] + ([contacts] if contacts != "full" else []),
+        sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 @functools.cache  # phases (and reward kinds) with the same shapes share one traced program
-def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: float, shaping, groups: int = 1):
-    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping, groups)
+def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: float, shaping, groups: int = 1,
+              phase_tasks: tuple | None = None):
+    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping, groups, phase_tasks)
     update, tx = ppo.make_update(env, net, ppo_cfg, groups)
     return env, update, tx
 
