@@ -30,6 +30,7 @@ camera:
 bench:           # `frx bench` / `make bench`; batch sizes and steps come from the scale preset
   render_only: false  # skip the physics-only rows
   phases: false       # also each phase's training env (its own contact pairs: GRASP, INSERT+ROTATE)
+  phase_baselines: false  # ... and the full model from those phases' starts (like for like)
   bounds_batch: 0     # > 0: also time physics with solver work / contacts removed at this batch
   scaling_per_device: 0  # > 0: weak scaling over 1, 2, 4, ... devices with this many envs each
   policy_batch: 0   # > 0: also time the residual env (cameras + base policy) at this batch

@@ -8,17 +8,21 @@ import time
 
 import jax
 import jax.numpy as jp
+import numpy as np
 
 from frx.sim.wrench_task import WrenchTask
 
+# Zero deltas; the gripper command: 0 (fingers slack; the wrench rests in the holder, as after a
+# reset) or 1 (closed: a held wrench stays in the hand, as in INSERT and ROTATE).
+REST, HOLD = jp.zeros(7), jp.zeros(7).at[6].set(1.0)
 
-def _program(task: WrenchTask, steps: int, render: bool):
+
+def _program(task: WrenchTask, steps: int, render: bool, action: jax.Array = REST):
     b = task.batched
-    zero = jp.zeros(7)
 
     def body(carry, _):
         state, acc = carry
-        state = b.step_batch(state, jp.broadcast_to(zero, (state.phase.shape[0], 7)))
+        state = b.step_batch(state, jp.broadcast_to(action, (state.phase.shape[0], 7)))
         if render:
             imgs = jax.vmap(task.images)(state)
             # Consume the pixels so XLA cannot drop the render.
@@ -34,14 +38,18 @@ def _program(task: WrenchTask, steps: int, render: bool):
     return run
 
 
-def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: list | None = None) -> dict:
-    """Control steps/s of `batch` envs (split over `devices` when given: one SPMD program)."""
+def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: list | None = None,
+            state=None, action: jax.Array = REST) -> dict:
+    """Control steps/s of `batch` envs (split over `devices` when given: one SPMD program), from
+    resets or from `state` (any phase model's layout), every env taking `action`."""
     from frx import parallel
 
-    state = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+    if state is None:
+        state = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+    state = jax.jit(task.adopt)(state)
     if devices is not None:
         state = parallel.shard_envs(state, batch, devices=devices)
-    run = _program(task, steps, render)
+    run = _program(task, steps, render, action)
     t0 = time.perf_counter()
     compiled = run.lower(state).compile()
     compile_s = time.perf_counter() - t0
@@ -52,6 +60,32 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: lis
     return {"batch": batch, "render": render, "steps": steps, "compile_s": compile_s,
             "seconds": dt, "steps_per_s": batch * steps / dt, "device": str(jax.devices()[0]),
             "devices": len(devices) if devices is not None else 1}
+
+
+def phase_starts(task: WrenchTask, batch: int, phase: int):
+    """(states, share) : the full model's expert states at the moment each env entered `phase`
+    from reset, for benches of that phase's model (from a reset, a model without the holder
+    and the table would drop the wrench through them and its solver would idle). Envs that did
+    not get there keep their reset; `share` is the fraction that did."""
+    from frx.sim.expert import Expert
+
+    expert = Expert(task)
+
+    def body(carry, _):
+        s, kept = carry
+        nxt = task.batched.step_batch(s, jax.vmap(expert.act)(s))
+        entered = (nxt.phase == phase) & (s.phase < phase)
+        kept = jax.tree.map(lambda a, b: jp.where(entered.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+                            nxt, kept)
+        return (nxt, kept), None
+
+    @jax.jit
+    def run(s):
+        (_, kept), _ = jax.lax.scan(body, (s, s), None, length=sum(task.config.horizons[:phase]))
+        return kept
+
+    kept = run(task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch)))
+    return kept, float(np.mean(np.asarray(kept.phase) == phase))
 
 
 def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1,

@@ -174,25 +174,36 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
           json_out: Path = typer.Option(None, "--json", help="also write results here")) -> None:
     """Env control-steps/s vs batch size, physics only and with both cameras, plus compile time."""
     cfg = _setup(config, ctx.args, debug)
-    from frx.bench import bounds, contacts_per_env, measure
+    from frx.bench import HOLD, REST, bounds, contacts_per_env, measure, phase_starts
+    from frx.sim.wrench_task import PHASE_NAMES
 
     task = make_task(cfg)
     rows = []
     # bench.phases: each phase's training env (its own contact pairs) beside the full task's.
-    models = [("full", task)]
+    # GRASP's model runs from resets like the full one; INSERT+ROTATE's from the expert's
+    # INSERT starts with the gripper closed (held wrench): see bench.phase_starts.
+    models = [("full", task, 0)]
     for k in range(3) if cfg.bench.get("phases", False) else ():
         t = task.for_phase(k)
-        if all(t is not u for _, u in models):
-            models.append((model_name(t), t))
-    typer.echo(f"{'model':>14} {'contacts':>8} {'batch':>6} {'render':>6} {'steps/s':>12} {'compile s':>10}")
-    for name, t in models:
-        for render in [False, True][int(bool(cfg.bench.get("render_only", False))):]:
-            for b in cfg.bench.batch_sizes:
-                r = measure(t, int(b), int(cfg.bench.steps), render)
-                r.update(model=name, contacts_per_env=t.contact_slots)
+        if all(t is not u for _, u, _ in models):
+            models.append((model_name(t), t, k))
+            if k and cfg.bench.get("phase_baselines", False):  # the full model from the same starts
+                models.append(("full", task, k))
+    typer.echo(f"{'model':>14} {'contacts':>8} {'starts':>7} {'batch':>6} {'render':>6} {'steps/s':>12} "
+               f"{'compile s':>10}")
+    for name, t, k in models:
+        for b in cfg.bench.batch_sizes:
+            state, share, action = None, 1.0, REST
+            if k > 0:
+                state, share = phase_starts(task, int(b), k)
+                action = HOLD
+            for render in [False, True][int(bool(cfg.bench.get("render_only", False))):]:
+                r = measure(t, int(b), int(cfg.bench.steps), render, state=state, action=action)
+                r.update(model=name, contacts_per_env=t.contact_slots,
+                         starts=PHASE_NAMES[k], starts_in_phase=share)
                 rows.append(r)
-                typer.echo(f"{name:>14} {t.contact_slots:>8} {r['batch']:>6} {str(r['render']):>6} "
-                           f"{r['steps_per_s']:>12.0f} {r['compile_s']:>10.1f}")
+                typer.echo(f"{name:>14} {t.contact_slots:>8} {PHASE_NAMES[k]:>7} {r['batch']:>6} "
+                           f"{str(r['render']):>6} {r['steps_per_s']:>12.0f} {r['compile_s']:>10.1f}")
     import jax
 
     typer.echo(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}")

@@ -85,32 +85,38 @@ def _first(phases, k):
     return [int(np.argmax(phases[:, e] == k)) for e in range(phases.shape[1])]
 
 
+@functools.cache
+def _phase_runs(task):
+    """The full model's 100 expert steps from reset, the GRASP model's from the same resets, and
+    the INSERT+ROTATE model's from the full run's INSERT starts (shared by the tests below)."""
+    s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(4), ENVS))
+    _, (q_full, ctrl, full) = _program(task)(s0)
+    t_ins = _first(_phase_of(full), 1)
+    _, (q_g, _, g) = _program(task.for_phase(0))(s0)
+    starts = jax.tree.map(lambda x: jp.stack([x[t_ins[e], e] for e in range(ENVS)]), full)
+    _, (q_i, _, i) = _program(task.for_phase(1))(starts)
+    return s0, full, np.asarray(q_full), ctrl, g, np.asarray(q_g), starts, i, np.asarray(q_i)
+
+
 def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
     """WrenchTask.for_phase: the GRASP model (11 of 26 pairs) from the same resets, and the
     INSERT+ROTATE model (21 pairs) from the full run's INSERT starts, follow the full model's
     expert trajectory through their phases: same phase switches, same poses."""
-    s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(4), ENVS))
-    _, (q_full, _, full) = _program(task)(s0)
+    s0, full, q_full, _, g, q_g, _, i, q_i = _phase_runs(task)
     ph = _phase_of(full)
     t_ins, t_rot = _first(ph, 1), _first(ph, 2)
     assert all(0 < a < b < STEPS - 10 for a, b in zip(t_ins, t_rot, strict=True)), (t_ins, t_rot)
-    q_full = np.asarray(q_full)
     w, n = task.idx.wrench_qpos, task.idx.nut_qpos
-
-    grasp_task = task.for_phase(0)
-    assert grasp_task.contact_slots == 44 and task.contact_slots == 104
-    _, (q_g, _, g) = _program(grasp_task)(s0)
+    assert task.for_phase(0).contact_slots == 44 and task.contact_slots == 104
     # GRASP ends (the wrench lifted clear) at the same control step on both models ...
     assert _first(_phase_of(g), 1) == t_ins
     # ... with the hand and the wrench where the full model has them.
-    err_g = max(np.abs(np.asarray(q_g)[:t_ins[e], e] - q_full[:t_ins[e], e]).max() for e in range(ENVS))
+    err_g = max(np.abs(q_g[:t_ins[e], e] - q_full[:t_ins[e], e]).max() for e in range(ENVS))
     assert err_g < 1e-3, err_g
 
     ins_task = task.for_phase(1)
     assert ins_task is task.for_phase(2) and ins_task.contact_slots == 84
-    starts = jax.tree.map(lambda x: jp.stack([x[t_ins[e], e] for e in range(ENVS)]), full)
-    _, (q_i, _, i) = _program(ins_task)(starts)
-    q_i, ph_i = np.asarray(q_i), _phase_of(i)
+    ph_i = _phase_of(i)
     # Model step j follows full step t_ins + 1 + j. INSERT completes at the same step ...
     assert [int(np.argmax(ph_i[:, e] == 2)) + t_ins[e] + 1 for e in range(ENVS)] == t_rot
     for e in range(ENVS):
@@ -128,8 +134,7 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
 def test_phase_models_are_the_full_physics_in_the_c_engine(task):
     """C engine, same controls: a phase model's trajectory is the full model's bit for bit while
     no removed pair touches (the expert never makes them touch: the census in NOTES.md)."""
-    s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(4), ENVS))
-    _, (_, ctrl, full) = _program(task)(s0)
+    s0, full, _, ctrl, *_ = _phase_runs(task)
     ph = _phase_of(full)
     for k, t0 in ((0, 0), (1, _first(ph, 1)[0])):
         start = jax.tree.map(lambda x, t=t0: x[t, 0], full) if k else jax.tree.map(lambda x: x[0], s0)
@@ -152,3 +157,21 @@ def test_phase_models_are_the_full_physics_in_the_c_engine(task):
             err = max(err, float(np.abs(d_f.qpos - d_p.qpos).max()))
         assert touched == 0
         assert err == 0.0, (k, err)
+
+
+def test_grouped_physics_steps_each_group_on_its_phase_model(task):
+    """The residual env's grouped step (train-residual with contacts=phase): a GRASP group and an
+    INSERT group in one program, each on its own model, state kept in the full model's layout."""
+    from frx.rl.residual_env import grouped_physics
+
+    s0, _, _, _, _, q_g, starts, _, q_i = _phase_runs(task)
+    expert = Expert(task)
+    both = jax.tree.map(lambda a, b: jp.stack([a, b]), s0, starts)  # [G=2, B=ENVS]
+    step = grouped_physics(task, 2, ENVS, (task.for_phase(0), task.for_phase(1)))
+    nxt = jax.jit(lambda s: step(s, jax.vmap(jax.vmap(expert.act))(s)))(both)
+    assert nxt.data._impl.contact.dist.shape == (2, ENVS, 104)
+    # One control step each, as the lone phase-model programs took it (same model, same batch).
+    q = np.asarray(nxt.data.qpos)
+    assert np.abs(q[0] - q_g[0]).max() < 1e-5, np.abs(q[0] - q_g[0]).max()
+    assert np.abs(q[1] - q_i[0]).max() < 1e-5, np.abs(q[1] - q_i[0]).max()
+    assert np.asarray(nxt.phase).tolist() == [[0] * ENVS, [1] * ENVS]

@@ -4,7 +4,7 @@
 # its limit still brings back what finished). Steps already done in this machine's run dir (a
 # warm machine keeps the ignored .device/ folder between calls) are skipped.
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
-# Steps: bench (4096 envs + bounds), bench-sizes, bench-dense, demos (paper-scale expert demos =
+# Steps: bench (4096 envs + bounds), bench-phases (full vs per-phase contact models), bench-sizes, bench-dense, demos (paper-scale expert demos =
 # the expert success measurement), base, res1..res3 (train-residual, reward=constant), res123
 # (the three at once, grouped), backward
 # (Algorithm 1), eval, eval-all, coupling. RES_ARGS / EVAL_ARGS add overrides to those stages. SCALE (default paper) and DEADLINE (seconds for the whole call,
@@ -65,14 +65,21 @@ for s in "$@"; do
              --json "$DEV/res/bench.json" ;;
     bench-sizes) step bench-sizes "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[1024,16384]" \
              --json "$DEV/res/bench_sizes.json" ;;
+    # bench-phases: the full task's env and each phase's training env (GRASP; INSERT+ROTATE share
+    # one model), physics only and with both cameras, at 4,096 envs: 6 programs (~50 s compile each).
+    bench-phases) step bench-phases "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[${PHASE_BATCH:-4096}]" \
+             bench.bounds_batch=0 bench.phases=true --json "$DEV/res/bench_phases.json" ;;
     bench-dense) step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
-        # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)
-    # the group counts (phase runs stepped as one batch), one program pair each.
+    # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)
+    # the group counts (phase runs stepped as one batch; group g is phase g % 3), POLICY_CONTACTS
+    # (default phase) the contact models (phase: each group on its phase model; full), one
+    # program each.
     bench-policy) for pb in ${POLICY_BATCHES:-2048}; do for pg in ${POLICY_GROUPS:-1}; do
-             step "bench-policy-$pb-g$pg" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" \
-               bench.render_only=true bench.policy_batch="$pb" bench.policy_groups="$pg" \
-               --json "$DEV/res/bench_policy_${pb}_g$pg.json" || break 2; done; done ;;
+             for pc in ${POLICY_CONTACTS:-phase}; do
+             step "bench-policy-$pb-g$pg-$pc" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" \
+               bench.render_only=true bench.policy_batch="$pb" bench.policy_groups="$pg" contacts="$pc" \
+               --json "$DEV/res/bench_policy_${pb}_g${pg}_$pc.json" || break 3; done; done; done ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ;;
     # resw: train the residual of the base's weakest phase (lowest oracle-start success in the
