@@ -62,30 +62,33 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: lis
             "devices": len(devices) if devices is not None else 1}
 
 
-def phase_starts(task: WrenchTask, batch: int, phase: int):
-    """(states, share) : the full model's expert states at the moment each env entered `phase`
-    from reset, for benches of that phase's model (from a reset, a model without the holder
-    and the table would drop the wrench through them and its solver would idle). Envs that did
-    not get there keep their reset; `share` is the fraction that did."""
+def phase_starts(task: WrenchTask, batch: int, last: int) -> dict[int, tuple]:
+    """{k: (states, share)} for k = 1..last: the full model's expert states at the moment each
+    env entered phase k from reset, for benches of that phase's model (from a reset, a model
+    without the holder and the table would drop the wrench through them and its solver would
+    idle). Envs that did not get there keep their reset; `share` is the fraction that did."""
     from frx.sim.expert import Expert
 
     expert = Expert(task)
+    phases = range(1, last + 1)
 
     def body(carry, _):
         s, kept = carry
         nxt = task.batched.step_batch(s, jax.vmap(expert.act)(s))
-        entered = (nxt.phase == phase) & (s.phase < phase)
-        kept = jax.tree.map(lambda a, b: jp.where(entered.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                            nxt, kept)
-        return (nxt, kept), None
+        out = []
+        for k, kk in zip(phases, kept, strict=True):
+            entered = (nxt.phase == k) & (s.phase < k)
+            out.append(jax.tree.map(
+                lambda a, b, e=entered: jp.where(e.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), nxt, kk))
+        return (nxt, tuple(out)), None
 
     @jax.jit
     def run(s):
-        (_, kept), _ = jax.lax.scan(body, (s, s), None, length=sum(task.config.horizons[:phase]))
+        (_, kept), _ = jax.lax.scan(body, (s, (s,) * last), None, length=sum(task.config.horizons[:last]))
         return kept
 
     kept = run(task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch)))
-    return kept, float(np.mean(np.asarray(kept.phase) == phase))
+    return {k: (st, float(np.mean(np.asarray(st.phase) == k))) for k, st in zip(phases, kept, strict=True)}
 
 
 def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1,
@@ -103,12 +106,16 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
 
     key = jax.random.PRNGKey(0)
     starts = jax.jit(task.batched.reset)(jax.random.split(key, batch))
-    bank = {k: jp.asarray(v) for k, v in state_io.to_arrays(starts).items()}
+    # Group g starts where phase g % 3 begins (INSERT/ROTATE: the expert's states there), so a
+    # phase model is timed on states that phase sees.
+    later = phase_starts(task, batch, min(groups - 1, 2)) if groups > 1 else {}
+    banks = {0: starts, **{k: st for k, (st, _) in later.items()}}
+    banks = {k: {n: jp.asarray(v) for n, v in state_io.to_arrays(st).items()} for k, st in banks.items()}
     imgs = jax.jit(jax.vmap(task.images))(starts)
     obs = {"third": imgs["third"][:1], "wrist": imgs["wrist"][:1],
            "proprio": jax.vmap(task.proprio)(starts)[:1]}
     params = jax.jit(policy.init)(key, obs)
-    ctx = stack_contexts([ResidualContext(params, wrist_trunk_params(params), bank,
+    ctx = stack_contexts([ResidualContext(params, wrist_trunk_params(params), banks[g % 3],
                                           jp.asarray(g % 3, jp.int32)) for g in range(groups)])
     phase_tasks = tuple(task.for_phase(g % 3) for g in range(groups)) if contacts == "phase" else None
     env = make_env(task, policy, batch, alpha=0.1, groups=groups, phase_tasks=phase_tasks)

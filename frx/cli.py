@@ -191,11 +191,14 @@ def bench(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
                 models.append(("full", task, k))
     typer.echo(f"{'model':>14} {'contacts':>8} {'starts':>7} {'batch':>6} {'render':>6} {'steps/s':>12} "
                f"{'compile s':>10}")
+    starts = {}  # batch -> the expert's phase starts (one prelude program per batch size)
     for name, t, k in models:
         for b in cfg.bench.batch_sizes:
             state, share, action = None, 1.0, REST
             if k > 0:
-                state, share = phase_starts(task, int(b), k)
+                if int(b) not in starts:
+                    starts[int(b)] = phase_starts(task, int(b), max(m[2] for m in models))
+                state, share = starts[int(b)][k]
                 action = HOLD
             for render in [False, True][int(bool(cfg.bench.get("render_only", False))):]:
                 r = measure(t, int(b), int(cfg.bench.steps), render, state=state, action=action)

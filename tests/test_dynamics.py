@@ -100,7 +100,7 @@ def _phase_runs(task):
 
 def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
     """WrenchTask.for_phase: the GRASP model (11 of 26 pairs) from the same resets, and the
-    INSERT+ROTATE model (21 pairs) from the full run's INSERT starts, follow the full model's
+    INSERT+ROTATE model (23 pairs) from the full run's INSERT starts, follow the full model's
     expert trajectory through their phases: same phase switches, same poses."""
     s0, full, q_full, _, g, q_g, _, i, q_i = _phase_runs(task)
     ph = _phase_of(full)
@@ -115,7 +115,7 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
     assert err_g < 1e-3, err_g
 
     ins_task = task.for_phase(1)
-    assert ins_task is task.for_phase(2) and ins_task.contact_slots == 84
+    assert ins_task is task.for_phase(2) and ins_task.contact_slots == 92
     ph_i = _phase_of(i)
     # Model step j follows full step t_ins + 1 + j. INSERT completes at the same step ...
     assert [int(np.argmax(ph_i[:, e] == 2)) + t_ins[e] + 1 for e in range(ENVS)] == t_rot
@@ -139,7 +139,7 @@ def test_phase_models_are_the_full_physics_in_the_c_engine(task):
     for k, t0 in ((0, 0), (1, _first(ph, 1)[0])):
         start = jax.tree.map(lambda x, t=t0: x[t, 0], full) if k else jax.tree.map(lambda x: x[0], s0)
         (m_f, d_f), (m_p, d_p) = task.to_mujoco(start), task.for_phase(k).to_mujoco(start)
-        assert m_p.npair == (11 if k == 0 else 21) and m_f.npair == 26
+        assert m_p.npair == (11 if k == 0 else 23) and m_f.npair == 26
         removed = [p for p in range(m_f.npair)
                    if {m_f.pair_geom1[p], m_f.pair_geom2[p]} not in
                    [{m_p.pair_geom1[q], m_p.pair_geom2[q]} for q in range(m_p.npair)]]

@@ -46,22 +46,25 @@ PHASE_NAMES = ("grasp", "insert", "rotate")
 # The contact pairs (geom names, as in the XML's <contact>) each phase's model keeps. Every pair
 # is computed every substep whether touching or not (4 slots per pair, ~all of the physics cost),
 # so a phase that cannot touch a pair should not pay for it. Chosen from the C-engine census of
-# the expert's contacts per phase (NOTES.md, session 9) and the geometry:
-# - GRASP never reaches the nut: the wrench starts >= 10 cm from it and the phase ends as soon as
-#   the handle is lifted 12 mm clear of the holder.
-# - INSERT and ROTATE start with the wrench held and lifted clear of the holder, and work 3 cm
-#   above the table at the nut; the holder cradles and the table are out of their reach.
-# Chained episodes (evaluation from reset, demos, consecutive rows) keep all pairs.
+# the expert's contacts per phase (NOTES.md, session 9: closest approach over 120 episodes) and
+# the geometry:
+# - GRASP never reaches the nut: the jaws start >= 9 cm from it and the phase ends as soon as the
+#   handle is lifted 12 mm clear of the holder.
+# - INSERT and ROTATE work with the wrench held 3 cm above the table (>= 29 mm clearance seen),
+#   so the table pairs go; the holder stays: INSERT starts right above it, and in ROTATE the
+#   swinging handle came within 2.7 mm of the cradles.
+# INSERT and ROTATE share one model (one compiled program for both). Chained episodes (demos,
+# evaluation from reset, consecutive rows) keep all pairs.
 _HAND_HANDLE = (("finger_l", "handle"), ("finger_r", "handle"), ("tooth_l", "handle"),
                 ("tooth_r", "handle"), ("cap_l", "handle"), ("cap_r", "handle"))
-_HOLDER_TABLE = (("handle", "cradle_a"), ("handle", "cradle_b"), ("handle", "table"),
-                 ("finger_l", "table"), ("finger_r", "table"))
-_JAWS_NUT = tuple((j, g) for j in ("jaw_l", "jaw_r", "jaw_back") for g in ("flange",)) + tuple(
+_HOLDER = (("handle", "cradle_a"), ("handle", "cradle_b"))
+_TABLE = (("handle", "table"), ("finger_l", "table"), ("finger_r", "table"))
+_JAWS_NUT = tuple((j, "flange") for j in ("jaw_l", "jaw_r", "jaw_back")) + tuple(
     (j, f"nut_{t}{i}") for t in ("", "t") for j in ("jaw_l", "jaw_r") for i in range(3))
 PHASE_PAIRS: dict[int, tuple[tuple[str, str], ...]] = {
-    0: _HAND_HANDLE + _HOLDER_TABLE,
-    1: _HAND_HANDLE + _JAWS_NUT,
-    2: _HAND_HANDLE + _JAWS_NUT,
+    0: _HAND_HANDLE + _HOLDER + _TABLE,
+    1: _HAND_HANDLE + _HOLDER + _JAWS_NUT,
+    2: _HAND_HANDLE + _HOLDER + _JAWS_NUT,
 }
 
 
