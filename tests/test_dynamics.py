@@ -67,7 +67,7 @@ def test_nan_env_is_reset_and_counted_others_untouched(task):
     # Same compiled 2-env expert program as above; env 1 starts with a NaN velocity.
     s0, (clean_final, (q_clean, _)) = _rollout(task, seed=4)
     poisoned = s0.replace(data=s0.data.replace(qvel=s0.data.qvel.at[1, 0].set(jp.nan)))
-    final, (q, _) = _program(task)(poisoned)
+    final, (q, _, _) = _program(task)(poisoned)
     assert np.all(np.isfinite(np.asarray(q)))
     assert np.asarray(final.nan_resets).tolist() == [0, 1]
     assert bool(final.done[1]) and not bool(final.success[1])  # counted as a failed episode
