@@ -4,7 +4,8 @@
 # its limit still brings back what finished). Steps already done in this machine's run dir (a
 # warm machine keeps the ignored .device/ folder between calls) are skipped.
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
-# Steps: bench (4096 envs + bounds), bench-phases (full vs per-phase contact models), bench-sizes, bench-dense, demos (paper-scale expert demos =
+# Steps: bench (4096 envs + bounds), bench-phases (full vs per-phase contact models), phase-parity
+# (expert per-phase success, full vs phase models, MJX), bench-sizes, bench-dense, demos (paper-scale expert demos =
 # the expert success measurement), base, res1..res3 (train-residual, reward=constant), res123
 # (the three at once, grouped), backward
 # (Algorithm 1), eval, eval-all, coupling. RES_ARGS / EVAL_ARGS add overrides to those stages. SCALE (default paper) and DEADLINE (seconds for the whole call,
@@ -69,6 +70,10 @@ for s in "$@"; do
     # one model), physics only and with both cameras, at 4,096 envs: 6 programs (~50 s compile each).
     bench-phases) step bench-phases "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[${PHASE_BATCH:-4096}]" \
              bench.bounds_batch=0 bench.phases=true --json "$DEV/res/bench_phases.json" ;;
+    # phase-parity: the expert's per-phase success in MJX from the same starts, full vs phase model
+    # (PARITY_ENVS envs, default 2048; 4 programs).
+    phase-parity) step phase-parity python3 tools/phase_contacts_mjx.py "${PARITY_ENVS:-2048}" 0 \
+             "$DEV/res/phase_parity.json" ;;
     bench-dense) step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
     # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)

@@ -8,6 +8,7 @@ qpos difference. (The C-engine version with more episodes: tools/c_engine_check.
   python tools/phase_contacts_mjx.py 16 0 /tmp/phase_mjx.json   # envs, seed, json
 """
 
+import functools
 import json
 import os
 import sys
@@ -26,6 +27,7 @@ from frx.sim.wrench_task import PHASE_NAMES, WrenchTask  # noqa: E402
 from frx.stages.collect_demos import _expert_chunk  # noqa: E402
 
 
+@functools.cache  # one program per model: INSERT and ROTATE share theirs
 def phase_rollout(task: WrenchTask, steps: int):
     expert = Expert(task)
 
