@@ -10,10 +10,10 @@ run_dir: runs/wrench
 phase: 1          # 1..3: GRASP, INSERT, ROTATE
 seed: 0
 reward: constant  # train-residual: constant (beta) or foresight (beta * p_phi)
-# Contact pairs of single-phase rollouts (train-residual, collect-terminals, label-rollouts):
-# phase = only the pairs that phase can touch (WrenchTask.for_phase; fewer contacts, cheaper
-# physics, one more compiled program per phase model); full = all 26. Anything that chains
-# phases (collect-demos, evaluate) always uses all of them.
+# Contact pairs of train-residual's env: phase = each run steps only the pairs its phase can
+# touch (WrenchTask.for_phase: GRASP 11 of 26, INSERT/ROTATE 23; cheaper physics, but its own
+# compiled programs); full = all 26. Anything that chains phases (collect-demos, evaluate)
+# always uses all of them; collect-terminals / label-rollouts: foresight.contacts.
 contacts: phase
 
 task:
@@ -70,6 +70,10 @@ foresight:       # collect-terminals, label-rollouts, fit-predictor (paper Sec. 
   token: 128
   heads: 4
   init: base             # predictor trunks start from the base encoder (base) or from scratch
+  # Contact model of collect-terminals / label-rollouts (phase | full). full: they are short
+  # (< 1-2 min each at paper scale) and share evaluate's one compiled rollout program; a phase
+  # model would add one compile (~1 min on an H100) per model for little physics saved.
+  contacts: full
 
 eval:            # episodes and seeds come from the scale preset
   granularities: all   # or a list of grasp, insert, rotate, grasp_insert, insert_rotate, full

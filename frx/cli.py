@@ -94,10 +94,11 @@ def model_name(task) -> str:
 
 
 def contact_task(cfg, phase: int):
-    """The task whose model steps a rollout of phase `phase` (0-based) alone: that phase's
-    contact pairs only with `contacts=phase`, all pairs with `contacts=full`."""
+    """The task whose model steps collect-terminals' / label-rollouts' rollouts of phase `phase`
+    (0-based) alone: that phase's contact pairs only with `foresight.contacts=phase`, all pairs
+    with `full` (the default: see conf/wrench.yaml)."""
     task = make_task(cfg)
-    return task.for_phase(phase) if cfg.contacts == "phase" else task
+    return task.for_phase(phase) if cfg.foresight.contacts == "phase" else task
 
 
 @functools.cache
@@ -470,7 +471,7 @@ def collect_terminals(ctx: typer.Context, config: str = CONFIG, debug: bool = DE
     _need(bank_path, "collect-demos", run_dir)
     out, t0 = run_dir / "terminals" / f"phase_{k}", time.time()
     keys = ["task", "camera", "base", "residual.alpha", "foresight.terminals", "foresight.batch",
-            "foresight.max_batches", "foresight.top_up_with_expert", "phase", "seed", "contacts"]
+            "foresight.max_batches", "foresight.top_up_with_expert", "phase", "seed", "foresight.contacts"]
     inputs = _base_params(run_dir) + [bank_path]
     if _fresh(cfg, "collect-terminals", out, keys, inputs, force):
         return
@@ -508,7 +509,7 @@ def label_rollouts(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG
           run_dir)
     out, t0 = run_dir / "labels" / f"phase_{k}", time.time()
     keys = ["task", "camera", "base", "residual", "foresight.k_rep", "foresight.label_batch", "phase", "seed",
-            "contacts"]
+            "foresight.contacts"]
     inputs = _base_params(run_dir) + [tdir / "terminals.npz",
                                       residual_dir(run_dir, reward, k + 1) / "params"]
     if _fresh(cfg, "label-rollouts", out, keys, inputs, force):

@@ -57,6 +57,8 @@ def validate(cfg: DictConfig) -> None:
            "multiples of 8", f"{cfg.camera.height}x{cfg.camera.width}")
     _check(cfg.reward in ("constant", "foresight"), "reward", "constant | foresight", cfg.reward)
     _check(cfg.contacts in ("phase", "full"), "contacts", "phase | full", cfg.contacts)
+    _check(cfg.foresight.contacts in ("phase", "full"), "foresight.contacts", "phase | full",
+           cfg.foresight.contacts)
     _check(cfg.ppo.num_envs > 0 and cfg.ppo.minibatches > 0 and cfg.ppo.num_envs % cfg.ppo.minibatches == 0,
            "ppo.minibatches", f"a divisor of ppo.num_envs={cfg.ppo.num_envs}", cfg.ppo.minibatches)
     _check(0 < cfg.residual.alpha <= 1, "residual.alpha", "(0, 1]", cfg.residual.alpha)

@@ -88,21 +88,36 @@ def _first(phases, k):
 
 @functools.cache
 def _phase_runs(task):
-    """The full model's 100 expert steps from reset, the GRASP model's from the same resets, and
-    the INSERT+ROTATE model's from the full run's INSERT starts (shared by the tests below)."""
+    """The full model's 100 expert steps from reset; then, in ONE grouped program as
+    train-residual runs it with contacts=phase (residual_env.grouped_physics: each group on its
+    phase model, state in the full model's layout), the GRASP model from the same resets and the
+    INSERT+ROTATE model from the full run's INSERT starts. One compile covers both phase models
+    and the grouped step (each MJX compile costs minutes on a CPU)."""
+    from frx.rl.residual_env import grouped_physics
+
     s0 = task.batched.reset(jax.random.split(jax.random.PRNGKey(4), ENVS))
     _, (q_full, ctrl, full) = _program(task)(s0)
     t_ins = _first(_phase_of(full), 1)
-    _, (q_g, _, g) = _program(task.for_phase(0))(s0)
     starts = jax.tree.map(lambda x: jp.stack([x[t_ins[e], e] for e in range(ENVS)]), full)
-    _, (q_i, _, i) = _program(task.for_phase(1))(starts)
-    return s0, full, np.asarray(q_full), ctrl, g, np.asarray(q_g), starts, i, np.asarray(q_i)
+    expert = Expert(task)
+    step = grouped_physics(task, 2, ENVS, (task.for_phase(0), task.for_phase(1)))
+
+    def body(s, _):
+        s2 = step(s, jax.vmap(jax.vmap(expert.act))(s))
+        return s2, (s2.data.qpos, s2)
+
+    both = jax.tree.map(lambda a, b: jp.stack([a, b]), s0, starts)  # [G=2, ENVS]
+    _, (q, st) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=STEPS))(both)
+    g, i = (jax.tree.map(lambda x, k=k: x[:, k], st) for k in (0, 1))
+    q = np.asarray(q)
+    return s0, full, np.asarray(q_full), ctrl, g, q[:, 0], starts, i, q[:, 1]
 
 
 def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
-    """WrenchTask.for_phase: the GRASP model (11 of 26 pairs) from the same resets, and the
-    INSERT+ROTATE model (23 pairs) from the full run's INSERT starts, follow the full model's
-    expert trajectory through their phases: same phase switches, same poses to float32 noise."""
+    """WrenchTask.for_phase, stepped as train-residual's grouped env steps it: the GRASP model
+    (11 of 26 pairs) from the same resets, and the INSERT+ROTATE model (23 pairs) from the full
+    run's INSERT starts, follow the full model's expert trajectory through their phases: same
+    phase switches, same poses to float32 noise."""
     s0, full, q_full, _, g, q_g, _, i, q_i = _phase_runs(task)
     ph = _phase_of(full)
     t_ins, t_rot = _first(ph, 1), _first(ph, 2)
@@ -118,6 +133,8 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
 
     ins_task = task.for_phase(1)
     assert ins_task is task.for_phase(2) and ins_task.contact_slots == 92
+    # The grouped step hands states back in the full model's layout (banks, checkpoints).
+    assert i.data._impl.contact.dist.shape == (STEPS, ENVS, 104)
     ph_i = _phase_of(i)
     for e in range(ENVS):
         span = STEPS - t_ins[e] - 1  # model step j follows full step t_ins + 1 + j
@@ -164,20 +181,3 @@ def test_phase_models_are_the_full_physics_in_the_c_engine(task):
         assert touched == 0
         assert err == 0.0, (k, err)
 
-
-def test_grouped_physics_steps_each_group_on_its_phase_model(task):
-    """The residual env's grouped step (train-residual with contacts=phase): a GRASP group and an
-    INSERT group in one program, each on its own model, state kept in the full model's layout."""
-    from frx.rl.residual_env import grouped_physics
-
-    s0, _, _, _, _, q_g, starts, _, q_i = _phase_runs(task)
-    expert = Expert(task)
-    both = jax.tree.map(lambda a, b: jp.stack([a, b]), s0, starts)  # [G=2, B=ENVS]
-    step = grouped_physics(task, 2, ENVS, (task.for_phase(0), task.for_phase(1)))
-    nxt = jax.jit(lambda s: step(s, jax.vmap(jax.vmap(expert.act))(s)))(both)
-    assert nxt.data._impl.contact.dist.shape == (2, ENVS, 104)
-    # One control step each, as the lone phase-model programs took it (same model, same batch).
-    q = np.asarray(nxt.data.qpos)
-    assert np.abs(q[0] - q_g[0]).max() < 1e-5, np.abs(q[0] - q_g[0]).max()
-    assert np.abs(q[1] - q_i[0]).max() < 1e-5, np.abs(q[1] - q_i[0]).max()
-    assert np.asarray(nxt.phase).tolist() == [[0] * ENVS, [1] * ENVS]
