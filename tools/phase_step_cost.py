@@ -43,12 +43,18 @@ def main() -> None:
     _, (_, _, full) = _program(task)(s0)
     t_ins = _first(_phase_of(full), 1)
     starts = jax.tree.map(lambda x: jp.stack([x[t_ins[e], e] for e in range(ENVS)]), full)
-    rows = {
-        "full, from resets": best(_program(task), s0),
-        "grasp model, from resets": best(_program(task.for_phase(0)), s0),
-        "full, from INSERT starts": best(_program(task), starts),
-        "insert+rotate model, from INSERT starts": best(_program(task.for_phase(1)), starts),
+    cases = {
+        "full, from resets": (_program(task), s0),
+        "grasp model, from resets": (_program(task.for_phase(0)), s0),
+        "full, from INSERT starts": (_program(task), starts),
+        "insert+rotate model, from INSERT starts": (_program(task.for_phase(1)), starts),
     }
+    # Interleaved rounds, best of each: the CPU is shared, so load drifts between cases.
+    rounds = int(os.environ.get("ROUNDS", "5"))
+    rows = {k: best(fn, a, reps=1) for k, (fn, a) in cases.items()}
+    for _ in range(rounds - 1):
+        for k, (fn, a) in cases.items():
+            rows[k] = min(rows[k], best(fn, a, reps=1))
     per = {k: v / (ENVS * STEPS) for k, v in rows.items()}
     images = jax.jit(jax.vmap(task.images))
     cam = best(images, s0) / ENVS
