@@ -68,8 +68,9 @@ for s in "$@"; do
              --json "$DEV/res/bench_sizes.json" ;;
     # bench-phases: the full task's env and each phase's training env (GRASP; INSERT+ROTATE share
     # one model), physics only and with both cameras, at 4,096 envs: 6 programs (~50 s compile each).
+    # PHASE_ARGS=bench.phase_baselines=true adds the full model from the INSERT starts (2 more).
     bench-phases) step bench-phases "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[${PHASE_BATCH:-4096}]" \
-             bench.bounds_batch=0 bench.phases=true --json "$DEV/res/bench_phases.json" ;;
+             bench.bounds_batch=0 bench.phases=true ${PHASE_ARGS:-} --json "$DEV/res/bench_phases.json" ;;
     # phase-parity: the expert's per-phase success in MJX from the same starts, full vs phase model
     # (PARITY_ENVS envs, default 2048; 4 programs).
     phase-parity) step phase-parity python3 tools/phase_contacts_mjx.py "${PARITY_ENVS:-2048}" 0 \
