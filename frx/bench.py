@@ -8,17 +8,21 @@ import time
 
 import jax
 import jax.numpy as jp
+import numpy as np
 
 from frx.sim.wrench_task import WrenchTask
 
+# Zero deltas; the gripper command: 0 (fingers slack; the wrench rests in the holder, as after a
+# reset) or 1 (closed: a held wrench stays in the hand, as in INSERT and ROTATE).
+REST, HOLD = jp.zeros(7), jp.zeros(7).at[6].set(1.0)
 
-def _program(task: WrenchTask, steps: int, render: bool):
+
+def _program(task: WrenchTask, steps: int, render: bool, action: jax.Array = REST):
     b = task.batched
-    zero = jp.zeros(7)
 
     def body(carry, _):
         state, acc = carry
-        state = b.step_batch(state, jp.broadcast_to(zero, (state.phase.shape[0], 7)))
+        state = b.step_batch(state, jp.broadcast_to(action, (state.phase.shape[0], 7)))
         if render:
             imgs = jax.vmap(task.images)(state)
             # Consume the pixels so XLA cannot drop the render.
@@ -34,14 +38,18 @@ def _program(task: WrenchTask, steps: int, render: bool):
     return run
 
 
-def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: list | None = None) -> dict:
-    """Control steps/s of `batch` envs (split over `devices` when given: one SPMD program)."""
+def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: list | None = None,
+            state=None, action: jax.Array = REST) -> dict:
+    """Control steps/s of `batch` envs (split over `devices` when given: one SPMD program), from
+    resets or from `state` (any phase model's layout), every env taking `action`."""
     from frx import parallel
 
-    state = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+    if state is None:
+        state = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+    state = jax.jit(task.adopt)(state)
     if devices is not None:
         state = parallel.shard_envs(state, batch, devices=devices)
-    run = _program(task, steps, render)
+    run = _program(task, steps, render, action)
     t0 = time.perf_counter()
     compiled = run.lower(state).compile()
     compile_s = time.perf_counter() - t0
@@ -54,26 +62,63 @@ def measure(task: WrenchTask, batch: int, steps: int, render: bool, devices: lis
             "devices": len(devices) if devices is not None else 1}
 
 
-def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1) -> dict:
+def phase_starts(task: WrenchTask, batch: int, last: int) -> dict[int, tuple]:
+    """{k: (states, share)} for k = 1..last: the full model's expert states at the moment each
+    env entered phase k from reset, for benches of that phase's model (from a reset, a model
+    without the holder and the table would drop the wrench through them and its solver would
+    idle). Envs that did not get there keep their reset; `share` is the fraction that did."""
+    from frx.sim.expert import Expert
+
+    expert = Expert(task)
+    phases = range(1, last + 1)
+
+    def body(carry, _):
+        s, kept = carry
+        nxt = task.batched.step_batch(s, jax.vmap(expert.act)(s))
+        out = []
+        for k, kk in zip(phases, kept, strict=True):
+            entered = (nxt.phase == k) & (s.phase < k)
+            out.append(jax.tree.map(
+                lambda a, b, e=entered: jp.where(e.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), nxt, kk))
+        return (nxt, tuple(out)), None
+
+    @jax.jit
+    def run(s):
+        (_, kept), _ = jax.lax.scan(body, (s, (s,) * last), None, length=sum(task.config.horizons[:last]))
+        return kept
+
+    kept = run(task.batched.reset(jax.random.split(jax.random.PRNGKey(0), batch)))
+    return {k: (st, float(np.mean(np.asarray(st.phase) == k))) for k, st in zip(phases, kept, strict=True)}
+
+
+def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1,
+                        contacts: str = "full") -> dict:
     """Control steps/s of the residual env with a zero residual: both cameras every step, the
     base policy re-planning its H-step chunks (flow sampling), the frozen wrist features, and
     finished episodes restarting from a bank. Untrained base params: the cost is the same.
     `groups` > 1: that many phase runs of `batch` envs stepped as one batch (how
-    train-residual trains several phases at once); steps/s counts all groups x batch envs."""
+    train-residual trains several phases at once); steps/s counts all groups x batch envs.
+    Group g is phase g % 3; `contacts="phase"` steps each on its phase model, as train-residual
+    does with `contacts=phase`."""
     from frx.policies.encoder import wrist_trunk_params
     from frx.rl.residual_env import ResidualContext, make_env, stack_contexts
     from frx.sim import state_io
 
     key = jax.random.PRNGKey(0)
     starts = jax.jit(task.batched.reset)(jax.random.split(key, batch))
-    bank = {k: jp.asarray(v) for k, v in state_io.to_arrays(starts).items()}
+    # Group g starts where phase g % 3 begins (INSERT/ROTATE: the expert's states there), so a
+    # phase model is timed on states that phase sees.
+    later = phase_starts(task, batch, min(groups - 1, 2)) if groups > 1 else {}
+    banks = {0: starts, **{k: st for k, (st, _) in later.items()}}
+    banks = {k: {n: jp.asarray(v) for n, v in state_io.to_arrays(st).items()} for k, st in banks.items()}
     imgs = jax.jit(jax.vmap(task.images))(starts)
     obs = {"third": imgs["third"][:1], "wrist": imgs["wrist"][:1],
            "proprio": jax.vmap(task.proprio)(starts)[:1]}
     params = jax.jit(policy.init)(key, obs)
-    ctx = stack_contexts([ResidualContext(params, wrist_trunk_params(params), bank,
+    ctx = stack_contexts([ResidualContext(params, wrist_trunk_params(params), banks[g % 3],
                                           jp.asarray(g % 3, jp.int32)) for g in range(groups)])
-    env = make_env(task, policy, batch, alpha=0.1, groups=groups)
+    phase_tasks = tuple(task.for_phase(g % 3) for g in range(groups)) if contacts == "phase" else None
+    env = make_env(task, policy, batch, alpha=0.1, groups=groups, phase_tasks=phase_tasks)
     zero = jp.zeros((groups, batch, 7))
 
     @jax.jit
@@ -96,7 +141,8 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
     jax.block_until_ready(compiled(state, jax.random.PRNGKey(1))[1])
     dt = time.perf_counter() - t0
     return {"batch": batch, "groups": groups, "steps": steps, "compile_s": compile_s, "seconds": dt,
-            "steps_per_s": groups * batch * steps / dt, "device": str(jax.devices()[0])}
+            "steps_per_s": groups * batch * steps / dt, "device": str(jax.devices()[0]),
+            "contacts": contacts}
 
 
 def scaling(task: WrenchTask, per_device: int, steps: int, render: bool) -> list[dict]:
@@ -142,5 +188,4 @@ def bounds(task: WrenchTask, batch: int, steps: int) -> list[dict]:
 
 
 def contacts_per_env(task: WrenchTask) -> int:
-    state = jax.jit(task.reset)(jax.random.PRNGKey(0))
-    return int(state.data.contact.dist.shape[0])
+    return task.contact_slots

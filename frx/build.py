@@ -21,6 +21,23 @@ def make_task(cfg: Any):
                               cast=str(cfg.camera.cast)))
 
 
+def model_name(task) -> str:
+    """'full', or the phases whose contact model `task` is (e.g. 'insert+rotate')."""
+    from frx.sim.wrench_task import PHASE_NAMES, PHASE_PAIRS
+
+    if task.contact_phase is None:
+        return "full"
+    return "+".join(PHASE_NAMES[k] for k, v in PHASE_PAIRS.items() if v == task.pairs)
+
+
+def contact_task(cfg: Any, phase: int):
+    """The task whose model steps collect-terminals' / label-rollouts' rollouts of phase `phase`
+    (0-based) alone: that phase's contact pairs only with `foresight.contacts=phase`, all pairs
+    with `full` (the default: see frx/schema.py)."""
+    task = make_task(cfg)
+    return task.for_phase(phase) if cfg.foresight.contacts == "phase" else task
+
+
 @functools.cache
 def _task(task_config, camera_config):
     from frx.sim.wrench_task import WrenchTask

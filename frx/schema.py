@@ -70,6 +70,8 @@ class Bench:
     scaling_per_device: int = num(0, ge=0, le=MAX_ENVS, doc="> 0: weak scaling, envs per device")
     policy_batch: int = num(0, ge=0, le=MAX_ENVS, doc="> 0: the residual env with the base in it")
     policy_groups: int = num(1, gt=0, le=16, doc="phase runs of policy_batch envs stepped together")
+    phases: bool = False  # also each phase's training env (its own contact pairs: GRASP, INSERT+ROTATE)
+    phase_baselines: bool = False  # ... and the full model from those phases' starts (like for like)
 
 
 @dataclass
@@ -155,6 +157,10 @@ class Foresight:
     token: int = num(128, gt=0, le=4096)
     heads: int = num(4, gt=0, le=64)
     init: str = choice("base", ("base", "scratch"), "predictor trunks from the base encoder or scratch")
+    # Contact model of collect-terminals / label-rollouts. full: they are short (< 1-2 min each at
+    # paper scale) and share evaluate's one compiled rollout program; a phase model would add one
+    # compile (~1 min on an H100) per model for little physics saved.
+    contacts: str = choice("full", ("phase", "full"), "contact pairs of the terminal/label rollouts")
 
 
 @dataclass
@@ -189,6 +195,11 @@ class Config:
     phase: int = num(1, ge=1, le=3, allowed="1..3", doc="GRASP, INSERT, ROTATE")
     seed: int = num(0, ge=0, le=2**31 - 1, noun="an integer ")
     reward: str = choice("constant", ("constant", "foresight"), "train-residual: beta or beta * p_phi")
+    # Contact pairs of train-residual's env: phase = each run steps only the pairs its phase can
+    # touch (WrenchTask.for_phase: GRASP 11 of 26, INSERT/ROTATE 23; cheaper physics, its own
+    # compiled programs); full = all 26. Whatever chains phases (collect-demos, evaluate) always
+    # uses all of them; collect-terminals / label-rollouts: foresight.contacts.
+    contacts: str = choice("phase", ("phase", "full"), "contact pairs of train-residual's env")
     task: Task = field(default_factory=Task)
     camera: Camera = field(default_factory=Camera)
     bench: Bench = field(default_factory=Bench)

@@ -9,6 +9,10 @@ demos:
 # on this CPU in session 9, when [80, 60, 60] left every ROTATE unfinished).
 task:
   horizons: [60, 80, 80]
+# The smoke pipeline keeps the one full-model program per stage kind: each phase model is one
+# more MJX compile (~40-100 s on a CPU) and CI is at its time limit. The phase models have their
+# own tests (tests/test_dynamics.py, tests/test_pipeline.py::test_grouped_phase_models...).
+contacts: full
 camera:
   height: 16
   width: 16

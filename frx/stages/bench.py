@@ -12,15 +12,38 @@ def stage(job) -> dict:
     import jax
 
     from frx import build
-    from frx.bench import bounds, contacts_per_env, measure
+    from frx.bench import HOLD, REST, bounds, contacts_per_env, measure, phase_starts
+    from frx.sim.wrench_task import PHASE_NAMES
 
     b, task, rows = job.cfg.bench, job.task, []
-    print(f"{'batch':>6} {'render':>6} {'steps/s':>12} {'compile s':>10}")
-    for render in [False, True][int(bool(b.render_only)):]:
+    # bench.phases: each phase's training env (its own contact pairs) beside the full task's.
+    # GRASP's model runs from resets like the full one; INSERT+ROTATE's from the expert's
+    # INSERT starts with the gripper closed (held wrench): see frx.bench.phase_starts.
+    models = [("full", task, 0)]
+    for k in range(3) if b.phases else ():
+        t = task.for_phase(k)
+        if all(t is not u for _, u, _ in models):
+            models.append((build.model_name(t), t, k))
+            if k and b.phase_baselines:  # the full model from the same starts
+                models.append(("full", task, k))
+    print(f"{'model':>14} {'contacts':>8} {'starts':>7} {'batch':>6} {'render':>6} {'steps/s':>12} "
+          f"{'compile s':>10}")
+    starts = {}  # batch -> the expert's phase starts (one prelude program per batch size)
+    for name, t, k in models:
         for n in b.batch_sizes:
-            r = measure(task, int(n), int(b.steps), render)
-            rows.append(r)
-            print(f"{r['batch']:>6} {str(r['render']):>6} {r['steps_per_s']:>12.0f} {r['compile_s']:>10.1f}")
+            state, share, action = None, 1.0, REST
+            if k > 0:
+                if int(n) not in starts:
+                    starts[int(n)] = phase_starts(task, int(n), max(m[2] for m in models))
+                state, share = starts[int(n)][k]
+                action = HOLD
+            for render in [False, True][int(bool(b.render_only)):]:
+                r = measure(t, int(n), int(b.steps), render, state=state, action=action)
+                r.update(model=name, contacts_per_env=t.contact_slots, starts=PHASE_NAMES[k],
+                         starts_in_phase=share)
+                rows.append(r)
+                print(f"{name:>14} {t.contact_slots:>8} {PHASE_NAMES[k]:>7} {r['batch']:>6} "
+                      f"{str(r['render']):>6} {r['steps_per_s']:>12.0f} {r['compile_s']:>10.1f}")
     print(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}")
     result = {"throughput": rows, "contacts_per_env": contacts_per_env(task),
               "substeps": task.config.substeps, "solver_iterations": int(task.mjx_model.opt.iterations)}
@@ -35,11 +58,11 @@ def stage(job) -> dict:
         from frx.stages.train_base import make_policy
 
         r = measure_policy_loop(task, make_policy(build.flow_config(job.cfg)), int(b.policy_batch),
-                                int(b.steps), int(b.policy_groups))
+                                int(b.steps), int(b.policy_groups), contacts=str(job.cfg.contacts))
         result["policy_loop"] = r
         print(f"with the base policy in the loop (residual env, zero residual), {r['groups']} "
-              f"group(s) x {r['batch']} envs: {r['steps_per_s']:.0f} steps/s "
-              f"(compile {r['compile_s']:.1f} s)")
+              f"group(s) x {r['batch']} envs, contacts={r['contacts']}: {r['steps_per_s']:.0f} "
+              f"steps/s (compile {r['compile_s']:.1f} s)")
     if b.scaling_per_device:
         from frx.bench import scaling
 

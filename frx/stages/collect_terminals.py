@@ -81,10 +81,12 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
 
 def stage(job) -> dict:
     """`frx collect-terminals` (frx.pipeline), k < K: the chained bases, no residual."""
+    from frx import build
     from frx.pipeline import bank
     from frx.stages.methods import chained, rollout_parts
 
-    k, f, task = job.k, job.cfg.foresight, job.task
+    k, f = job.k, job.cfg.foresight
+    task = build.contact_task(job.cfg, k - 1)  # its rollouts end with phase k
     bases, net, make_rollout = rollout_parts(job.cfg, task, job.run_dir)
     top_up = state_io.load(job.path(bank(k + 1))) if f.top_up_with_expert else None
     starts = state_io.load(job.path(bank(k)))

@@ -74,10 +74,12 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
 def stage(job) -> dict:
     """`frx label-rollouts` (frx.pipeline): pi_{k+1} = base + its residual (foresight where a
     phase follows it, else constant), from every terminal state of phase k."""
+    from frx import build
     from frx.pipeline import K, policy_reward
     from frx.stages.methods import chained, load_residual, rollout_parts, zero_residual
 
-    k, f, task = job.k, job.cfg.foresight, job.task
+    k, f = job.k, job.cfg.foresight
+    task = build.contact_task(job.cfg, k)  # its rollouts are phase k + 1 alone (0-based k)
     reward = policy_reward(k + 1)
     bases, net, make = rollout_parts(job.cfg, task, job.run_dir)
     residuals = [zero_residual(task, net)] * K
