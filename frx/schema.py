@@ -123,7 +123,8 @@ class Ablate:
     # whole: ablate.variants=[] or ablate.variants=[{name:short,steps:3000}]); frx.config
     # checks the keys and their ranges.
     variants: Any = field(default_factory=lambda: [{"name": "no_shift", "shift": 0},
-                                                   {"name": "no_normalize", "normalize": False}])
+                                                   {"name": "no_normalize", "normalize": False}],
+                          metadata={"allowed": "a list of {name: ..., base.* key: value, ...}"})
 
 
 @dataclass

@@ -60,6 +60,8 @@ def test_collect_demos(run_dir):
     # Held-out expert episodes (disjoint reset keys) give evaluation its own oracle starts: no
     # evaluation start is a training start, and evaluate reads them.
     assert m["heldout"]["episodes"] == 2, m["heldout"]
+    recorded = json.loads((out / "manifest.json").read_text())["metrics"]["heldout"]
+    assert recorded["episodes"] == 2 and "2000003" in recorded["key_stream"]
     for name in ("grasp", "insert", "rotate"):
         with np.load(out / f"start_{name}.npz") as a, np.load(out / f"eval_{name}.npz") as b:
             train, held = a["data.qpos"], b["data.qpos"]

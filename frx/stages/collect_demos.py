@@ -144,4 +144,8 @@ def stage(job) -> dict:
               f"expert full {h['full']:.3f}")
     print(f"  episodes: {metrics['episodes']}  nan resets: {metrics['nan_resets']}"
           f"  wall: {metrics['wall_time_s']:.1f}s")
-    return {k: metrics[k] for k in phases}
+    out = {k: metrics[k] for k in phases}
+    if "heldout" in metrics:  # the manifest records where evaluation's oracle starts came from
+        out["heldout"] = {"episodes": metrics["heldout"]["episodes"],
+                          "key_stream": metrics["heldout"]["key_stream"], "full": metrics["heldout"]["full"]}
+    return out
