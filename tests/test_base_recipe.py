@@ -106,3 +106,32 @@ def test_normalisation_statistics_come_from_the_data():
     np.testing.assert_allclose(np.asarray(saved[0]["norm"]["action_mean"]), flat.mean(0), atol=1e-5)
     np.testing.assert_allclose(np.asarray(saved[0]["norm"]["action_std"]), np.maximum(flat.std(0), 1e-2),
                                atol=1e-5)
+
+
+def test_a_killed_training_resumes_from_its_checkpoint(tmp_path):
+    """A run stopped after its checkpoint and started again ends where an uninterrupted run
+    ends: same weights (exactly: the same program from the same state)."""
+    arrays, table, frames, _ = _synthetic()
+    r = tb.Recipe(steps=40, batch=8, lr=1e-3, ema=0.9)
+    group = _group([r], len(table["t"]))
+    whole, _, _ = tb.train_group(FLOW, arrays, table, frames, group, seed=0, chunk=10)
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_two(c, _):
+        if c == 1:
+            raise Killed
+
+    ckpt = tmp_path / "ckpt"
+    try:
+        tb.train_group(FLOW, arrays, table, frames, group, seed=0, chunk=10, ckpt=ckpt, ckpt_every=2,
+                       on_chunk=kill_after_two)
+    except Killed:
+        pass
+    assert checkpoints.load_meta(ckpt)["chunks_done"] == 2
+    resumed, metrics, _ = tb.train_group(FLOW, arrays, table, frames, group, seed=0, chunk=10, ckpt=ckpt,
+                                         ckpt_every=2)
+    assert [s for s, _ in metrics[0]["loss_curve"]] == [10, 20, 30, 40]
+    for a, b in zip(jax.tree.leaves(whole[0]), jax.tree.leaves(resumed[0]), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)

@@ -21,7 +21,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import shutil
 import time
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -179,10 +181,15 @@ class Group:
 
 
 def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group: Group, seed: int,
-                chunk: int = 250, on_chunk=None) -> tuple[list[Any], list[dict], Any]:
+                chunk: int = 250, on_chunk=None, ckpt: Path | None = None,
+                ckpt_every: int = 8) -> tuple[list[Any], list[dict], Any]:
     """Train the group's policies; returns each policy's saved variables (EMA weights + its
     normalisation), its metrics, and the raw final weights ([G, ...]). `table` = {"t", "ep"}:
-    [N] of the frame rows; `frames` = prerender's output for them (or any images + proprio)."""
+    [N] of the frame rows; `frames` = prerender's output for them (or any images + proprio).
+
+    With `ckpt`, the whole training state is saved there every `ckpt_every` chunks, and a run
+    with the same group, recipes and seed resumes from it (a call killed at a device time limit
+    loses at most `ckpt_every` chunks)."""
     policy = make_policy(flow)
     G = len(group.names)
     base = group.recipes[0]
@@ -254,14 +261,27 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
 
         return jax.lax.scan(body, state, None, length=chunk)
 
-    losses, t0 = [], time.time()
-    bar = tqdm(range(n_chunks), desc=f"train-base {'+'.join(group.names)}", unit=f"x{chunk} steps")
+    losses, t0, start = [], time.time(), 0
+    # What a checkpoint must match to be resumed: the same group trained the same way.
+    ident = {"names": group.names, "recipes": [dataclasses.asdict(r) for r in group.recipes],
+             "rows": [int(n) for n in n_rows], "seed": seed, "chunk": chunk, "steps": steps,
+             "table": zlib.crc32(t_tab.tobytes() + ep_tab.tobytes())}
+    meta = checkpoints.load_meta(ckpt) if ckpt is not None else None
+    if meta is not None and meta.get("ident") == ident:
+        state = checkpoints.load_state(ckpt, state)
+        start = int(meta["chunks_done"])
+        losses = [(s_, np.asarray(v, np.float32)) for s_, v in meta["losses"]]
+        print(f"train-base: resumed from {ckpt} at step {start * chunk} of {steps}", flush=True)
+    bar = tqdm(range(start, n_chunks), desc=f"train-base {'+'.join(group.names)}", unit=f"x{chunk} steps")
     for c in bar:
         state, loss = run_chunk(state, consts, frames, arrays, tab)
         lc = np.asarray(loss)  # [chunk, G]
         losses.append(((c + 1) * chunk, lc.mean(0)))
         bar.set_postfix(loss=" ".join(f"{v:.3f}" for v in lc[-1]))
-        if on_chunk is not None:
+        if ckpt is not None and ((c + 1) % ckpt_every == 0 and c + 1 < n_chunks):
+            checkpoints.save_state(ckpt, state, {"ident": ident, "chunks_done": c + 1,
+                                                 "losses": [(s_, v.tolist()) for s_, v in losses]})
+        if on_chunk is not None:  # after the chunk (and its checkpoint) is done
             on_chunk(c, time.time() - t0)
     wall = time.time() - t0
     raw, _, ema, _, _ = state
@@ -292,6 +312,7 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
     out_dir/<name>/ (params = EMA weights + normalisation, params_raw = the weights without
     EMA, loss.csv, metrics.json)."""
     t0 = time.time()
+    out_dir.mkdir(parents=True, exist_ok=True)
     from frx.build import flow_config
 
     flow, recipe = flow_config(cfg), Recipe.from_config(cfg.base)
@@ -303,7 +324,8 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
     group = Group(names=[policy_name(w) for w in POLICIES],
                   phase_ids=np.array([-1 if w == E2E else w for w in POLICIES]), rows=rows,
                   recipes=[recipe] * len(POLICIES))
-    saved, metrics, raw = train_group(flow, arrays, table, frames, group, int(cfg.seed))
+    saved, metrics, raw = train_group(flow, arrays, table, frames, group, int(cfg.seed),
+                                      ckpt=out_dir / "ckpt")
     out = {"frames": int(len(table["t"])), "render_s": t_render, "policies": {}}
     for g, (name, params, m) in enumerate(zip(group.names, saved, metrics, strict=True)):
         d = out_dir / name
@@ -318,6 +340,7 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
         out["policies"][name] = m
     out["wall_time_s"] = time.time() - t0
     (out_dir / "metrics.json").write_text(json.dumps(out, indent=2))
+    shutil.rmtree(out_dir / "ckpt", ignore_errors=True)  # the policies are saved: nothing to resume
     return out
 
 
@@ -325,6 +348,8 @@ def stage(job) -> dict:
     """The pipeline's entry (frx.pipeline): the demos in, the four policies out."""
     from frx.sim import state_io
 
+    if job.force:  # afresh: no resuming from an earlier run's checkpoint
+        shutil.rmtree(job.out / "ckpt", ignore_errors=True)
     m = run(job.task, state_io.load(job.path("demos/demos.npz")), job.cfg, job.out)
     for name, pm in m["policies"].items():
         print(f"train-base {name}: {pm['samples']} samples, {pm['steps']} steps, final loss "
