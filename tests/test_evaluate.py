@@ -19,7 +19,7 @@ def test_one_rollout_per_first_phase_gives_every_granularity(monkeypatch):
     reached = {GRASP: [0, 1, 2, 2], INSERT: [1, 2, 2, 1], ROTATE: [2, 2, 2, 2]}
     success = {GRASP: [0, 0, 0, 1], INSERT: [0, 1, 0, 0], ROTATE: [1, 1, 0, 1]}
     calls = []
-    monkeypatch.setattr(ev, "_starts", lambda task, banks, first, last, e, s: (first, last))
+    monkeypatch.setattr(ev, "_starts", lambda task, banks, first, last, e, s, key_offset: (first, last))
     monkeypatch.setattr(ev.parallel, "shard_envs", lambda x, n: x)
     monkeypatch.setattr(ev, "terminal_arrays", lambda res, first, ok: {"first": first, "ok": ok})
 
