@@ -1,4 +1,5 @@
 import os
+import time
 
 import jax
 import pytest
@@ -10,6 +11,27 @@ from frx.compiled import release_if_many_maps
 jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+# FRX_TEST_COMPILE_LOG=FILE: one line per traced / compiled program (test, event, program,
+# seconds). Almost all of the suite's time is XLA compiling MJX programs, so this is the map of
+# which tests compile which programs (and which share them): read it before adding a shape.
+_COMPILE_LOG = os.environ.get("FRX_TEST_COMPILE_LOG")
+_current = {"test": "(collection)"}
+
+
+def _log_event(event, secs, **kw):
+    if event.endswith(("backend_compile_duration", "jaxpr_trace_duration")):
+        with open(_COMPILE_LOG, "a") as f:
+            f.write(f"{time.time():.1f}\t{_current['test']}\t{event.rsplit('/', 1)[-1]}\t"
+                    f"{kw.get('fun_name', '?')}\t{secs:.2f}\n")
+
+
+if _COMPILE_LOG:
+    jax.monitoring.register_event_duration_secs_listener(_log_event)
+
+
+def pytest_runtest_setup(item):
+    _current["test"] = item.nodeid
 
 
 @pytest.fixture(autouse=True)
@@ -25,3 +47,13 @@ def task():
     from frx.sim.wrench_task import WrenchTask
 
     return WrenchTask()
+
+
+# The smoke pipeline is the suite's longest chain (its tests share one run directory and must run
+# in order in one process). Under `pytest -n 2 --dist loadfile` (the Makefile's test command) it
+# goes to one worker first and every other file to the other one meanwhile.
+_FIRST = "test_pipeline.py"
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda item: item.path.name != _FIRST)  # stable: file order kept otherwise

@@ -1,8 +1,8 @@
 """Save and restore batches of env states (start banks, terminal banks) as .npz files.
 
 Only the integration state is stored (qpos, qvel, act, ctrl, mocap, time, warm start and the
-task fields); `restore` recomputes everything else with one jitted `mjx.forward`, so a bank is
-a few hundred bytes per env instead of a full mjx.Data.
+task fields); `restore` recomputes the poses with one jitted `derive` (the next step recomputes
+the rest), so a bank is a few hundred bytes per env instead of a full mjx.Data.
 """
 
 from __future__ import annotations
@@ -15,9 +15,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jp
 import numpy as np
-from mujoco import mjx
 
-from frx.sim.wrench_task import EnvState, WrenchTask, full_precision
+from frx.sim.wrench_task import EnvState, WrenchTask, derive, full_precision
 
 _DATA_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time", "qacc_warmstart")
 
@@ -72,4 +71,4 @@ def from_arrays(task: WrenchTask, arrays: dict[str, jax.Array], template: EnvSta
     data = template.data.replace(**{k: arrays[f"data.{k}"] for k in _DATA_FIELDS})
     fields = {f: arrays[f] for f in template.__dataclass_fields__ if f != "data" and f in arrays}
     state = template.replace(data=data, **fields)
-    return state.replace(data=full_precision(mjx.forward)(task.model_of(state), state.data))
+    return state.replace(data=full_precision(derive)(task.model_of(state), state.data))

@@ -41,6 +41,16 @@ def full_precision(fn):
 
     return wrapped
 
+def derive(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+    """Body, geom and camera poses from qpos and mocap: all that a predicate, an observation or
+    a camera reads between steps. Not `mjx.forward`: every `mjx.step` recomputes collisions,
+    constraints and accelerations from the integration state (its solver warm start,
+    `qacc_warmstart`, is part of that state), so a reset or a restored bank needs only these.
+    It compiles about five times faster than `forward` on a CPU (8 s vs 49 s measured, session
+    10), and reset, restore and each step's divergence recovery all contain it."""
+    return mjx.camlight(model, mjx.kinematics(model, data))
+
+
 PHASE_NAMES = ("grasp", "insert", "rotate")
 
 # The contact pairs (geom names, as in the XML's <contact>) each phase's model keeps. Every pair
@@ -373,7 +383,7 @@ class WrenchTask:
         model = self.model_for(variant, bolt_pos)
         data = mjx.make_data(model).replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
                                             ctrl=ctrl)
-        data = mjx.forward(model, data)
+        data = derive(model, data)
         zero_i = jp.zeros((), jp.int32)
         return EnvState(
             data=data, variant=variant, bolt_pos=bolt_pos, phase=zero_i, phase_step=zero_i,
@@ -551,10 +561,13 @@ class BatchedTask:
 
     def step_batch(self, state: EnvState, action: jax.Array) -> EnvState:
         """vmapped step; envs that diverged are reset (one cond for the whole batch)."""
-        # Check inputs too: a NaN already in the state (e.g. injected) is caught the same way.
-        state = state.replace(diverged=state.diverged | ~finite_state(state))
-        state = jax.lax.cond(jp.any(state.diverged), jax.vmap(self.task.recover), lambda s: s, state)
+        # A NaN already in the input (injected, or in a loaded bank) is caught by the same one
+        # recovery after the step: a step never changes the key, variant, count or final phase
+        # that `recover` keeps, so this equals recovering before and after (one copy of the
+        # reset in the program instead of two: a third of the compile time on a CPU).
+        bad_in = state.diverged | ~finite_state(state)
         out = jax.vmap(self.task.step)(state, action)
+        out = out.replace(diverged=out.diverged | bad_in)
         return jax.lax.cond(jp.any(out.diverged), jax.vmap(self.task.recover), lambda s: s, out)
 
 

@@ -31,13 +31,12 @@ import jax
 import jax.numpy as jp
 import numpy as np
 import optax
-from mujoco import mjx
 from tqdm import tqdm
 
 from frx import checkpoints
 from frx.policies.encoder import BaseEncoder
 from frx.policies.flow import FlowConfig, FlowPolicy, identity_norm
-from frx.sim.wrench_task import EnvState, WrenchTask, full_precision
+from frx.sim.wrench_task import EnvState, WrenchTask, derive, full_precision
 
 E2E = "e2e"
 POLICIES = (0, 1, 2, E2E)  # phase index (0-based) or the end-to-end policy
@@ -99,7 +98,7 @@ def render_batch(task: WrenchTask, template: EnvState, arrays: dict, t: jax.Arra
         model = task.model_of(s)
         d = s.data.replace(qpos=arrays["qpos"][t, ep], mocap_pos=arrays["mocap_pos"][ep],
                            mocap_quat=arrays["mocap_quat"][ep])
-        d = full_precision(lambda: mjx.camlight(model, mjx.kinematics(model, d)))()
+        d = full_precision(derive)(model, d)
         s = s.replace(data=d)
         imgs = task.images(s)
         return {"third": imgs["third"], "wrist": imgs["wrist"], "proprio": task.proprio(s)}
@@ -220,7 +219,8 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
 
     keys = jax.random.split(jax.random.PRNGKey(seed), G)
     obs0 = {"third": frames["third"][:1], "wrist": frames["wrist"][:1], "proprio": frames["proprio"][:1]}
-    params = jax.vmap(lambda k: policy.init(k, obs0)["params"])(keys)
+    # One jitted init: eagerly, flax compiles each initializer per shape (~4 s each on a CPU).
+    params = jax.jit(jax.vmap(lambda k: policy.init(k, obs0)["params"]))(keys)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(_schedule(base, steps)))
     opt_state = jax.vmap(opt.init)(params)
     ema_decay = jp.asarray([r.ema for r in group.recipes], jp.float32)
