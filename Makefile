@@ -14,11 +14,8 @@ $(BIN)/frx:
 
 install: $(BIN)/frx
 
-# Two workers (pytest-xdist), whole files each: XLA compiles on about one core, so on a 2-core
-# machine the smoke-pipeline file runs on one worker while every other file runs on the other.
-TEST_WORKERS ?= 2
 test: install
-	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist loadfile --durations=25
+	$(BIN)/python -m pytest tests --durations=25
 
 # The whole pipeline at smoke scale on the CPU (tiny counts, every code path); its last line is
 # the report's path. Not through $(MAKE) reproduce: make would print "Leaving directory" after it.

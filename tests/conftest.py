@@ -8,9 +8,11 @@ from frx.compiled import release_if_many_maps
 
 # Persist XLA compilations between test runs and between the `frx` subprocesses some tests start:
 # the MJX step costs ~40 s to compile on a CPU.
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# FRX_JAX_CACHE=off turns it off (as for the `frx` command).
+_CACHE = os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))
+if _CACHE != "off":
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 # FRX_TEST_COMPILE_LOG=FILE: one line per traced / compiled program (test, event, program,
 # seconds). Almost all of the suite's time is XLA compiling MJX programs, so this is the map of
@@ -48,12 +50,3 @@ def task():
 
     return WrenchTask()
 
-
-# The smoke pipeline is the suite's longest chain (its tests share one run directory and must run
-# in order in one process). Under `pytest -n 2 --dist loadfile` (the Makefile's test command) it
-# goes to one worker first and every other file to the other one meanwhile.
-_FIRST = "test_pipeline.py"
-
-
-def pytest_collection_modifyitems(items):
-    items.sort(key=lambda item: item.path.name != _FIRST)  # stable: file order kept otherwise
