@@ -157,9 +157,8 @@ def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = 
     env_state, obs = _jit_reset(env)(k_env, ctx)
     carry = jax.tree.map(lambda x: jp.broadcast_to(x, (groups,) + x.shape), net.initial_carry(cfg.num_envs))
     start = jp.ones((groups, cfg.num_envs), bool)
-    # Jitted: eagerly, flax compiles every initializer per shape (seconds each on a CPU).
-    one = lambda k, c, o, s: net.init(k, c, jax.tree.map(lambda x: x[None], o), s[None])  # noqa: E731
-    params = jax.jit(jax.vmap(one))(k_net, carry, obs, start)
+    params = jax.vmap(lambda k, c, o, s: net.init(k, c, jax.tree.map(lambda x: x[None], o), s[None]))(
+        k_net, carry, obs, start)
     return _strong(TrainState(params, env_state, obs, carry, start, k_next,
                               jp.zeros((groups, cfg.num_envs))))
 

@@ -219,8 +219,7 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
 
     keys = jax.random.split(jax.random.PRNGKey(seed), G)
     obs0 = {"third": frames["third"][:1], "wrist": frames["wrist"][:1], "proprio": frames["proprio"][:1]}
-    # One jitted init: eagerly, flax compiles each initializer per shape (~4 s each on a CPU).
-    params = jax.jit(jax.vmap(lambda k: policy.init(k, obs0)["params"]))(keys)
+    params = jax.vmap(lambda k: policy.init(k, obs0)["params"])(keys)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(_schedule(base, steps)))
     opt_state = jax.vmap(opt.init)(params)
     ema_decay = jp.asarray([r.ema for r in group.recipes], jp.float32)
