@@ -49,4 +49,3 @@ def task():
     from frx.sim.wrench_task import WrenchTask
 
     return WrenchTask()
-

@@ -41,6 +41,7 @@ def full_precision(fn):
 
     return wrapped
 
+
 def derive(model: mjx.Model, data: mjx.Data) -> mjx.Data:
     """Body, geom and camera poses from qpos and mocap: all that a predicate, an observation or
     a camera reads between steps. Not `mjx.forward`: every `mjx.step` recomputes collisions,
