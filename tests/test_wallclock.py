@@ -11,12 +11,20 @@ def test_wall_clock_logs_in_flight_stage_and_sums_invocations(tmp_path):
     log = tmp_path / "run" / "reproduce_times.json"
     a = WallClock(log, every=0.05)
     a.begin("collect-demos")
-    time.sleep(0.3)
-    # Mid-stage, as a SIGKILL would leave it: the heartbeat has already written the time spent.
-    seen = json.loads(log.read_text())["runs"][0]
-    assert seen["stages"]["collect-demos"] >= 0.2
-    assert seen["wall_s"] >= 0.2
+    # Mid-stage, as a SIGKILL would leave it: the heartbeat alone keeps writing the time spent.
+    # Polled, not slept for a fixed time: on a loaded 2-core machine the heartbeat thread can
+    # run late, and a fixed sleep once read 0.1 s after 0.3 s.
+    deadline = time.time() + 20.0
+    while time.time() < deadline:
+        time.sleep(0.05)
+        seen = json.loads(log.read_text())["runs"][0]
+        if seen["stages"].get("collect-demos", 0.0) >= 0.3:
+            break
+    assert seen["stages"]["collect-demos"] >= 0.3
+    assert seen["wall_s"] >= 0.3
     a._halt.set()  # the "killed" invocation writes nothing more
+    time.sleep(0.2)  # let a heartbeat already past its wait finish its write
+    spent_a = json.loads(log.read_text())["runs"][0]["stages"]["collect-demos"]
     b = WallClock(log, every=0.05)
     b.begin("collect-demos")
     time.sleep(0.1)
@@ -26,7 +34,7 @@ def test_wall_clock_logs_in_flight_stage_and_sums_invocations(tmp_path):
     b.stop()
     w = wall_times(log)
     assert len(json.loads(log.read_text())["runs"]) == 2
-    assert 0.3 <= w["collect-demos"] < 0.6
-    assert 0.1 <= w["train-base"] < 0.3
+    assert spent_a + 0.1 <= w["collect-demos"] < spent_a + 1.0
+    assert 0.1 <= w["train-base"] < 1.0
     assert w["total"] >= w["collect-demos"] + w["train-base"] - 0.1
     assert wall_times(tmp_path / "missing.json") is None
