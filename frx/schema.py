@@ -110,6 +110,8 @@ class Base:
     ema: float = num(0.999, ge=0, lt=1, doc="EMA decay of the saved weights (0: the raw weights)")
     shift: int = num(4, ge=0, le=64, doc="random-shift augmentation, +-pixels (training only)")
     normalize: bool = True  # per-dimension action/proprio normalisation from the demos
+    chunk: int = num(250, gt=0, le=100_000, doc="steps per compiled chunk (steps round up to whole chunks)")
+    checkpoint_every: int = num(8, gt=0, le=100_000, doc="chunks between resumable checkpoints (base/ckpt)")
 
 
 @dataclass

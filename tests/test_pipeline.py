@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -107,56 +108,76 @@ def test_train_residual(run_dir):
         assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
         assert (out / "params").is_dir() and (out / "manifest.json").exists()
         assert json.loads((out / "metrics.json").read_text())["trained_with_phases"] == [1, 2, 3]
-    # --force trains again from iteration 0 (not a resume of the finished ckpt), here alone.
-    out = run_dir / "residual" / "constant" / "phase_3"
-    _frx("train-residual", "--phase", "3", "reward=constant", f"run_dir={run_dir}", "--force")
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["resumed_at_iteration"] is None and m["trained_with_phases"] == [3]
-    assert len((out / "curve.csv").read_text().splitlines()) == 1 + 2
+    # --force trains again from iteration 0 (not a resume of the finished ckpts). Same three
+    # phases, so the same compiled program; a phase trained alone is backward's (G=1) program.
+    before = {k: (run_dir / "residual" / "constant" / f"phase_{k}" / "ckpt").stat().st_mtime_ns
+              for k in (1, 2, 3)}
+    _frx("train-residual", "--phase", "1,2,3", "reward=constant", f"run_dir={run_dir}", "--force")
+    for phase in (1, 2, 3):
+        out = run_dir / "residual" / "constant" / f"phase_{phase}"
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["resumed_at_iteration"] is None and m["trained_with_phases"] == [1, 2, 3]
+        assert len((out / "curve.csv").read_text().splitlines()) == 1 + 2
+        assert (out / "ckpt").stat().st_mtime_ns != before[phase]
 
 
 def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir):
     """In the grouped env a group's envs follow from its own context (bank, phase, base) and
     key alone, not from where it sits in the group: the same three runs in two orders give the
-    same per-run states and observations through reset and two steps (one compiled program;
-    compared across orders, since MJX's rounding depends on the batch size and the untrained
-    smoke bases make contacts chaotic). The grouped PPO itself is checked exactly in test_ppo."""
+    same per-run states, observations, losses and parameters through reset and one PPO
+    iteration (3 env steps; compared across orders, since MJX's rounding depends on the batch
+    size and the untrained smoke bases make contacts chaotic). It runs the programs
+    test_train_residual compiled (the stage's own `_programs`, laid out by its `place`): a
+    grouped env compiled apart from them is two more MJX programs of minutes each on a CPU.
+    The grouped PPO itself is checked exactly in test_ppo."""
+    from frx import build
     from frx import config as frx_config
-    from frx.cli import _flow, make_task
-    from frx.rl.residual_env import make_env
+    from frx.rl import ppo
     from frx.sim import state_io
+    from frx.stages import fit_predictor
     from frx.stages import train_residual as tr
 
     cfg = frx_config.load("wrench", ["scale=smoke", f"run_dir={run_dir}"])
-    task = make_task(cfg)
+    task, flow, pcfg = build.make_task(cfg), build.flow_config(cfg), build.ppo_config(cfg)
+    net_p, bank_size = build.predictor(cfg), int(cfg.residual.bank_size)
+    like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+    zeros = jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), like)
     runs = [tr.PhaseRun(k, run_dir / "base" / f"phase_{k + 1}",
-                        state_io.load(run_dir / "demos" / f"start_{name}.npz"), run_dir / "unused")
+                        state_io.load(run_dir / "demos" / f"start_{name}.npz"), run_dir / "unused", zeros)
             for k, name in enumerate(("grasp", "insert", "rotate"))]
-    policy, _ = tr.group_context(task, runs[:1], _flow(cfg), 4, 0)
-    env = make_env(task, policy, 2, 0.1, groups=3)
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
-    residual = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 7))  # one per run, moved with it
+    shaping = fit_predictor.shaping(net_p)
+    policy, _ = tr.group_context(task, runs[:1], flow, bank_size, 0, shaping)
+    net = tr.residual_net(**build.net_sizes(cfg))
+    env, update, tx = tr._programs(task, policy, net, pcfg, float(cfg.residual.alpha), shaping, 3, None)
 
     def roll(order):
-        _, ctx = tr.group_context(task, [runs[i] for i in order], _flow(cfg), 4, 0)
-        keys = jp.stack([jax.random.PRNGKey(11 + i) for i in order])
-        s, obs = reset(keys, ctx)
-        seen = [(np.asarray(s.task.data.qpos), {k: np.asarray(v) for k, v in obs.items()})]
-        for t in range(2):
-            s, obs, *_ = step(s, residual[np.asarray(order)], keys + t + 1)
-            seen.append((np.asarray(s.task.data.qpos), {k: np.asarray(v) for k, v in obs.items()}))
-        return np.asarray(s.task.phase), seen
+        _, ctx = tr.group_context(task, [runs[i] for i in order], flow, bank_size, 0, shaping)
+        keys = jp.stack([jax.random.PRNGKey(11 + i) for i in order])  # one per run, moved with it
+        ts = ppo.init(keys, env, net, pcfg, ctx, groups=3)
+        ts, opt = tr.place(ts, jax.vmap(tx.init)(ts.params), pcfg.num_envs)
+        seen = [(np.asarray(ts.env_state.task.data.qpos), {k: np.asarray(v) for k, v in ts.obs.items()})]
+        phase = np.asarray(ts.env_state.task.phase)
+        ts, _, m = update(ts, opt, False)
+        seen.append((np.asarray(ts.env_state.task.data.qpos), {k: np.asarray(v) for k, v in ts.obs.items()}))
+        return phase, seen, jax.tree.map(np.asarray, ts.params), {k: np.asarray(v) for k, v in m.items()}
 
-    phase_a, a = roll([0, 1, 2])
-    phase_b, b = roll([2, 0, 1])
+    phase_a, a, params_a, m_a = roll([0, 1, 2])
+    phase_b, b, params_b, m_b = roll([2, 0, 1])
     assert phase_a[:, 0].tolist() == [0, 1, 2] and phase_b[:, 0].tolist() == [2, 0, 1]
+    moved = ((0, 1), (1, 2), (2, 0))  # run i sits at position i in a, pos_b in b
     for (qa, oa), (qb, ob) in zip(a, b, strict=True):
-        for run, pos_b in ((0, 1), (1, 2), (2, 0)):  # run i sits at position i in a, pos_b in b
+        for run, pos_b in moved:
             np.testing.assert_allclose(qa[run], qb[pos_b], atol=1e-6)
             for k in oa:
                 np.testing.assert_allclose(oa[k][run], ob[k][pos_b], atol=1e-5, err_msg=k)
-    # ...and the runs really differ: three phases' starts, not one copied.
+    for run, pos_b in moved:
+        for k in m_a:
+            np.testing.assert_allclose(m_a[k][run], m_b[k][pos_b], rtol=1e-5, atol=1e-6, err_msg=k)
+        for x, y in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b), strict=True):
+            np.testing.assert_allclose(x[run], y[pos_b], atol=1e-5)
+    # ...and the runs really differ: three phases' starts, not one copied, and each trained.
     assert np.abs(a[0][0][0] - a[0][0][2]).max() > 1e-3
+    assert np.abs(a[1][0][0] - a[0][0][0]).max() > 0  # the iteration stepped the envs
 
 
 def test_backward(run_dir):
@@ -227,10 +248,10 @@ RESIDUAL_ARGS = ["train-residual", "--phase", "2", "reward=constant", "residual.
                  "residual.checkpoint_every=1"]
 
 
-def _upstream_copy(run_dir, dest):
-    """A run directory holding only the demos and bases of the smoke run."""
+def _upstream_copy(run_dir, dest, names=("demos", "base")):
+    """A run directory holding only the demos and bases (or `names`) of the smoke run."""
     dest.mkdir()
-    for name in ("demos", "base"):
+    for name in names:
         shutil.copytree(run_dir / name, dest / name)
     shutil.copy(run_dir / "frx_run.json", dest / "frx_run.json")
     return dest
@@ -250,30 +271,99 @@ def _rows(csv):
     return max(0, len(csv.read_text().splitlines()) - 1) if csv.exists() else 0
 
 
+BASE_ARGS = ["train-base", "base.steps=12", "base.chunk=2", "base.checkpoint_every=1"]
+
+
+def _chunks_done(ckpt):
+    try:
+        return int((checkpoints.load_meta(ckpt) or {}).get("chunks_done", 0))
+    except OSError:  # caught between the checkpoint's two renames
+        return 0
+
+
 def test_sigkill_three_times_then_resume_is_bit_identical(run_dir, tmp_path):
-    ref = _upstream_copy(run_dir, tmp_path / "ref")
-    _frx(*RESIDUAL_ARGS, f"run_dir={ref}")
-    run = _upstream_copy(run_dir, tmp_path / "killed")
-    out = run / "residual" / "constant" / "phase_2"
+    """A real SIGKILL, three times, of a stage whose checkpoints come fast (train-base: one every
+    2 steps here, 6 chunks), anywhere inside a chunk or a checkpoint write; the resumed run ends
+    with the uninterrupted run's four policies, EMA and raw weights, bit for bit."""
+    ref = _upstream_copy(run_dir, tmp_path / "ref", ("demos",))
+    _frx(*BASE_ARGS, f"run_dir={ref}")
+    run = _upstream_copy(run_dir, tmp_path / "killed", ("demos",))
+    ckpt = run / "base" / "ckpt"
     rng = random.Random()
-    targets = sorted(rng.sample(range(1, 6), 3))  # of the 6 iterations (1 warm-up + 5 joint)
+    targets = sorted(rng.sample(range(1, 6), 3))  # checkpoints after chunks 1..5 of 6
     killed_at = []
     for target in targets:
-        p = subprocess.Popen([sys.executable, "-m", "frx.cli", *RESIDUAL_ARGS, f"run_dir={run}",
+        p = subprocess.Popen([sys.executable, "-m", "frx.cli", *BASE_ARGS, f"run_dir={run}",
                               "scale=smoke"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        while p.poll() is None and _rows(out / "curve.csv") < target:
+        while p.poll() is None and _chunks_done(ckpt) < target:
             time.sleep(0.02)
-        time.sleep(rng.uniform(0.0, 0.3))  # anywhere inside the next iteration or checkpoint write
+        time.sleep(rng.uniform(0.0, 0.3))  # anywhere inside the next chunk or checkpoint write
         p.send_signal(signal.SIGKILL)
         p.wait()
-        killed_at.append((target, p.returncode))
-    assert any(rc == -signal.SIGKILL for _, rc in killed_at), killed_at
+        killed_at.append((target, p.returncode, _chunks_done(ckpt)))
+    assert any(rc == -signal.SIGKILL for _, rc, _ in killed_at), killed_at
+    r = _frx(*BASE_ARGS, f"run_dir={run}")
+    assert "resumed from" in r.stdout or any(done == 0 for *_, done in killed_at), (r.stdout, killed_at)
+    for name in ("phase_1", "phase_2", "phase_3", "e2e"):
+        for which in ("params", "params_raw"):
+            a, b = _leaves(ref / "base" / name / which), _leaves(run / "base" / name / which)
+            assert [k for k, _ in a] == [k for k, _ in b]
+            for (k, x), (_, y) in zip(a, b, strict=True):
+                assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, which, k, killed_at)
+    assert not ckpt.exists()  # the policies are saved: nothing left to resume
+
+
+class _Crash(BaseException):
+    """Stands in for a SIGKILL inside this process: no handler in frx catches a BaseException
+    that is not KeyboardInterrupt, so the stage stops where it is, mid-way through a checkpoint."""
+
+
+def _crash_on_rename(monkeypatch, n: int, after: bool):
+    """The n-th rename of a checkpoint write (frx.checkpoints) raises _Crash, before or after it
+    is done: every window of the write (the new one half made, the old one moved aside, both)."""
+    calls = [0]
+    base = type(Path())
+
+    class CrashingPath(base):
+        def rename(self, target):
+            calls[0] += 1
+            if calls[0] == n and not after:
+                raise _Crash(n)
+            out = base.rename(self, target)
+            if calls[0] == n and after:
+                raise _Crash(n)
+            return out
+
+    monkeypatch.setattr(checkpoints, "Path", CrashingPath)
+
+
+def test_train_residual_interrupted_anywhere_then_resumed_is_bit_identical(run_dir, tmp_path,
+                                                                          monkeypatch):
+    """train-residual stopped three times (in this process, reusing its compiled program),
+    each time inside a checkpoint write, then resumed: checkpoint and parameters bit for bit
+    those of the uninterrupted run. The real SIGKILL is the train-base test above; both
+    stages write checkpoints through frx.checkpoints."""
+    ref = _upstream_copy(run_dir, tmp_path / "ref")
+    _frx(*RESIDUAL_ARGS, f"run_dir={ref}")
+    run = _upstream_copy(run_dir, tmp_path / "stopped")
+    out = run / "residual" / "constant" / "phase_2"
+    rng = random.Random()
+    # 6 checkpoints (1 + 2 renames each after the first) and the params: 12 renames in all.
+    stops = [(rng.randint(1, 4), rng.random() < 0.5) for _ in range(3)]
+    for n, after in stops:
+        with monkeypatch.context() as m:
+            _crash_on_rename(m, n, after)
+            with pytest.raises(_Crash):
+                run_cli([*RESIDUAL_ARGS, f"run_dir={run}", "scale=smoke"])
+        assert not (out / "manifest.json").exists()
     _frx(*RESIDUAL_ARGS, f"run_dir={run}")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["resumed_at_iteration"], (m, stops)  # it resumed, not started afresh
     for name in ("ckpt", "params"):
         a, b = _leaves(ref / "residual" / "constant" / "phase_2" / name), _leaves(out / name)
         assert [k for k, _ in a] == [k for k, _ in b]
         for (k, x), (_, y) in zip(a, b, strict=True):
-            assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k, killed_at)
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k, stops)
 
 
 def test_changed_config_marks_exactly_the_downstream_stale(run_dir, tmp_path):

@@ -324,7 +324,8 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
                   phase_ids=np.array([-1 if w == E2E else w for w in POLICIES]), rows=rows,
                   recipes=[recipe] * len(POLICIES))
     saved, metrics, raw = train_group(flow, arrays, table, frames, group, int(cfg.seed),
-                                      ckpt=out_dir / "ckpt")
+                                      chunk=int(cfg.base.chunk), ckpt=out_dir / "ckpt",
+                                      ckpt_every=int(cfg.base.checkpoint_every))
     out = {"frames": int(len(table["t"])), "render_s": t_render, "policies": {}}
     for g, (name, params, m) in enumerate(zip(group.names, saved, metrics, strict=True)):
         d = out_dir / name

@@ -88,10 +88,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
         ts, opt = stack_contexts([checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
                           for g, r in enumerate(runs)])
         print(f"train-residual phase {names}: resuming at iteration {done} of {len(schedule)}")
-    parallel.check_batch(ppo_cfg.num_envs, "ppo.num_envs")
-    ts, opt = ppo.shard(ts, ppo_cfg.num_envs, axis=1), parallel.replicate(opt)
-    # Frozen params and the start bank are shared by all envs: replicated, whatever their shapes.
-    ts = ts._replace(env_state=ts.env_state._replace(ctx=parallel.replicate(ts.env_state.ctx)))
+    ts, opt = place(ts, opt, ppo_cfg.num_envs)
     t0 = time.time() - prior_s
     for r, rr in zip(runs, rows, strict=True):
         (r.out_dir / "curve.csv").write_text(_CSV_HEADER + "".join(",".join(map(str, x)) + "\n" for x in rr))
@@ -166,6 +163,15 @@ def group_context(task: WrenchTask, runs: list[PhaseRun], flow, bank_size: int, 
         jp.asarray(bool(r.use_shaping and shaping is not None)))
         for r, (_, params) in zip(runs, loaded, strict=True)])
     return loaded[0][0], ctx
+
+
+def place(ts, opt, num_envs: int):
+    """The training state laid out over the devices as `update` is compiled for: envs split
+    across devices, optimiser state, frozen params and start banks replicated."""
+    parallel.check_batch(num_envs, "ppo.num_envs")
+    ts, opt = ppo.shard(ts, num_envs, axis=1), parallel.replicate(opt)
+    # Frozen params and the start bank are shared by all envs: replicated, whatever their shapes.
+    return ts._replace(env_state=ts.env_state._replace(ctx=parallel.replicate(ts.env_state.ctx))), opt
 
 
 def _group(g: int, tree):
