@@ -14,8 +14,12 @@ $(BIN)/frx:
 
 install: $(BIN)/frx
 
+# Two workers (pytest-xdist), whole files each, in the order tests/conftest.py sets: XLA compiles
+# on about one core, so on a 2-core machine the smoke chain runs on one worker while the other
+# files run on the other. TEST_WORKERS=0 runs everything in one process.
+TEST_WORKERS ?= 2
 test: install
-	$(BIN)/python -m pytest tests --durations=25
+	$(BIN)/python -m pytest tests -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=25
 
 # The whole pipeline at smoke scale on the CPU (tiny counts, every code path); its last line is
 # the report's path. Not through $(MAKE) reproduce: make would print "Leaving directory" after it.

@@ -49,3 +49,25 @@ def task():
     from frx.sim.wrench_task import WrenchTask
 
     return WrenchTask()
+
+
+@pytest.fixture(scope="session")
+def smoke_upstream(tmp_path_factory):
+    """The smoke run's demos and bases, made once for the whole test run: under pytest-xdist
+    every worker's basetemp sits in one shared directory, where the first worker to ask builds
+    them under a file lock (tests/smoke_run.py) and the other reads them when they are done."""
+    from smoke_run import build_upstream
+
+    base = tmp_path_factory.getbasetemp()
+    return build_upstream(base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base)
+
+
+# Under `pytest -n 2 --dist loadfile --no-loadscope-reorder` (the Makefile's test command) files go
+# to workers in this order: the smoke chain first (the suite's longest: its tests share one run
+# directory and run in order in one process), the other files to the other worker one by one, and
+# the second pipeline file last, by when the shared demos and bases are long made.
+_FIRST, _LAST = "test_pipeline.py", "test_pipeline_upstream.py"
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda item: (item.path.name != _FIRST) + 2 * (item.path.name == _LAST))
