@@ -62,12 +62,15 @@ def smoke_upstream(tmp_path_factory):
     return build_upstream(base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base)
 
 
-# Under `pytest -n 2 --dist loadfile --no-loadscope-reorder` (the Makefile's test command) files go
-# to workers in this order: the smoke chain first (the suite's longest: its tests share one run
-# directory and run in order in one process), the other files to the other worker one by one, and
-# the second pipeline file last, by when the shared demos and bases are long made.
-_FIRST, _LAST = "test_pipeline.py", "test_pipeline_upstream.py"
+# Under `pytest -n 2 --dist loadfile --no-loadscope-reorder` (the Makefile's test command) whole
+# files go to the workers in this order, each worker taking the next file when it has at most 2
+# tests left: the smoke chain first (the suite's longest: its tests share one run directory and
+# run in order in one process; its first test builds the shared demos and bases), test_dynamics on
+# the other worker meanwhile, then the second pipeline file there (the demos and bases are made by
+# then), then the rest on whichever worker is free.
+_ORDER = ("test_pipeline.py", "test_dynamics.py", "test_pipeline_upstream.py")
 
 
 def pytest_collection_modifyitems(items):
-    items.sort(key=lambda item: (item.path.name != _FIRST) + 2 * (item.path.name == _LAST))
+    rank = {name: i for i, name in enumerate(_ORDER)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(_ORDER)))  # stable: the rest keep their order

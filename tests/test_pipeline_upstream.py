@@ -112,31 +112,44 @@ def _crash_on_rename(monkeypatch, n: int, after: bool):
 
 def test_train_residual_interrupted_anywhere_then_resumed_is_bit_identical(run_dir, tmp_path,
                                                                           monkeypatch):
-    """train-residual stopped three times (in this process, reusing its compiled program),
-    each time inside a checkpoint write, then resumed: checkpoint and parameters bit for bit
-    those of the uninterrupted run. The real SIGKILL is the train-base test above; both
-    stages write checkpoints through frx.checkpoints."""
+    """train-residual stopped three times (in this process, reusing its compiled program), in
+    each window of a checkpoint write, then resumed: every run resumes from the last complete
+    checkpoint, and the end is bit for bit the uninterrupted run's checkpoint and parameters.
+    The real SIGKILL is the train-base test above; both stages checkpoint through frx.checkpoints."""
     ref = _upstream_copy(run_dir, tmp_path / "ref")
     _frx(*RESIDUAL_ARGS, f"run_dir={ref}")
     run = _upstream_copy(run_dir, tmp_path / "stopped")
     out = run / "residual" / "constant" / "phase_2"
-    rng = random.Random()
-    # 6 checkpoints (1 + 2 renames each after the first) and the params: 12 renames in all.
-    stops = [(rng.randint(1, 4), rng.random() < 0.5) for _ in range(3)]
-    for n, after in stops:
-        with monkeypatch.context() as m:
+    # One checkpoint per iteration: the first is one rename (tmp -> ckpt), each later one two
+    # (ckpt -> ckpt.old, tmp -> ckpt, then ckpt.old removed). (n, after) = stop at the n-th
+    # rename of the run, after it or before it; `done` = the iterations the complete checkpoint
+    # then holds.
+    stops = [
+        ((2, True), 1),   # the old checkpoint moved aside, the new one not yet in place
+        ((1, False), 1),  # the new checkpoint written in full, not yet renamed
+        ((3, True), 3),   # the new one in place, the old one not yet removed
+    ]
+    resumed_from = 0
+    for (n, after), done in stops:
+        printed = io.StringIO()
+        with monkeypatch.context() as m, contextlib.redirect_stdout(printed):
             _crash_on_rename(m, n, after)
             with pytest.raises(_Crash):
                 run_cli([*RESIDUAL_ARGS, f"run_dir={run}", "scale=smoke"])
+        if resumed_from:
+            assert f"resuming at iteration {resumed_from} of 6" in printed.getvalue(), printed.getvalue()
+        assert len(checkpoints.load_meta(out / "ckpt")["rows"]) == done, ((n, after), done)
         assert not (out / "manifest.json").exists()
+        resumed_from = done
     _frx(*RESIDUAL_ARGS, f"run_dir={run}")
     m = json.loads((out / "metrics.json").read_text())
-    assert m["resumed_at_iteration"], (m, stops)  # it resumed, not started afresh
+    assert m["resumed_at_iteration"] == 3, m
     for name in ("ckpt", "params"):
         a, b = _leaves(ref / "residual" / "constant" / "phase_2" / name), _leaves(out / name)
         assert [k for k, _ in a] == [k for k, _ in b]
         for (k, x), (_, y) in zip(a, b, strict=True):
-            assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k, stops)
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k)
+    assert not (out / "ckpt.old").exists() and not (out / "ckpt.tmp").exists()
 
 
 def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameters(run_dir, tmp_path):
