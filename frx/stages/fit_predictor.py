@@ -58,7 +58,6 @@ def params_like(net: ForesightPredictor, height: int, width: int):
 
 
 @functools.cache  # the same function object for the same net: programs using it are shared
-@functools.cache  # one hook per predictor shape: train-residual's programs are cached on it
 def shaping(net: ForesightPredictor):
     """The residual env's foresight hook: (params, images) -> p_phi(o') (paper Eq. 8)."""
     return lambda params, imgs: jax.nn.sigmoid(net.apply(params, {v: imgs[v] for v in VIEWS}))
