@@ -1,7 +1,15 @@
 import os
 import time
 
-import jax
+# XLA:CPU's newer fusion emitters cost compile time the suite cannot afford: the batched MJX
+# step compiles in 31 s without them against 50 s with them (this 2-core CPU, batch 2; same
+# trajectory to the printed digit), and nearly all of the suite's time is XLA compiling MJX
+# programs. Read once, when JAX starts its CPU backend, so this comes before any computation;
+# the `frx` subprocesses some tests start inherit it.
+os.environ["XLA_FLAGS"] = " ".join(
+    [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_use_fusion_emitters=false"]).strip()
+
+import jax  # noqa: E402
 import pytest
 
 from frx.compiled import release_if_many_maps

@@ -84,7 +84,8 @@ def test_sharded_envs_match_one_device(tmp_path):
 
     tests_dir = os.path.dirname(os.path.abspath(__file__))
     cache = os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+    flags = os.environ.get("XLA_FLAGS", "")  # conftest's compile-time flags, plus 4 host devices
+    env = dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=4".strip(),
                PYTHONPATH=os.path.dirname(tests_dir))
     # The MJX part compiles the task's step twice on 4 host devices (~2.5 min on a 2-core CPU):
     # opt-in with FRX_TEST_MJX_SHARDING=1 (measured result in NOTES.md); the PPO part always runs.
