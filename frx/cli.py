@@ -206,6 +206,9 @@ def run_cli(args: list[str]) -> int:
 
 def main() -> None:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from frx.compiled import use_cpu_compile_flags
+
+    use_cpu_compile_flags()
     import jax
 
     # Persist compilations across stages and runs: each stage re-traces the same MJX programs.

@@ -5,9 +5,27 @@ Linux's default vm.max_map_count (65,530) and XLA aborts the process (SIGABRT) o
 Dropping JAX's compiled-program caches unmaps them; with the persistent compilation cache on, a
 program needed again is read back from disk instead of compiled."""
 
+import importlib.util
 import os
 
 _MAPS = "/proc/self/maps"
+
+# XLA:CPU's newer fusion emitters cost compile time that CPU runs of this project (the smoke
+# pipeline, the test suite) are bound by: the batched MJX step compiles in 31 s without them
+# against 50 s with them, the smoke PPO update in ~130 s against ~185 s (this 2-core CPU), for
+# about the same step time. A CPU-backend flag: GPU programs do not read it.
+CPU_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def use_cpu_compile_flags() -> None:
+    """Add CPU_XLA_FLAGS to XLA_FLAGS (before JAX starts its backends, which read it once) where
+    no GPU is present and the flag is not already set either way."""
+    if os.path.exists("/dev/nvidiactl") or any(
+            importlib.util.find_spec(m) for m in ("jax_cuda12_plugin", "jax_cuda13_plugin")):
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    add = [f for f in CPU_XLA_FLAGS if f.split("=")[0] not in flags]
+    os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
 
 
 def memory_maps() -> int:
@@ -30,3 +48,4 @@ def release_if_many_maps(limit: int = 25_000) -> bool:
     jax.clear_caches()
     gc.collect()
     return True
+

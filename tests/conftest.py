@@ -1,18 +1,16 @@
 import os
 import time
 
-# XLA:CPU's newer fusion emitters cost compile time the suite cannot afford: the batched MJX
-# step compiles in 31 s without them against 50 s with them (this 2-core CPU, batch 2; same
-# trajectory to the printed digit), and nearly all of the suite's time is XLA compiling MJX
-# programs. Read once, when JAX starts its CPU backend, so this comes before any computation;
-# the `frx` subprocesses some tests start inherit it.
-os.environ["XLA_FLAGS"] = " ".join(
-    [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_use_fusion_emitters=false"]).strip()
+from frx.compiled import use_cpu_compile_flags
+
+# The CPU compile flags `frx` runs with (frx.compiled): nearly all of the suite's time is XLA
+# compiling MJX programs. Set before JAX starts its backend; `frx` subprocesses inherit them.
+use_cpu_compile_flags()
 
 import jax  # noqa: E402
-import pytest
+import pytest  # noqa: E402
 
-from frx.compiled import release_if_many_maps
+from frx.compiled import release_if_many_maps  # noqa: E402
 
 # Persist XLA compilations between test runs and between the `frx` subprocesses some tests start:
 # the MJX step costs ~40 s to compile on a CPU.

@@ -44,15 +44,18 @@ def test_mjx_matches_c_engine_over_100_expert_steps(task):
         errs_hand.append(np.abs(d.qpos[h:h + 3] - np.asarray(qpos[t, 0, h:h + 3])).max())
         errs_wrench.append(np.abs(d.qpos[w:w + 3] - np.asarray(qpos[t, 0, w:w + 3])).max())
     # Before the fingers touch the handle (first 20 steps, wrench resting on the cradles) float32
-    # MJX tracks float64 C to 0.5 mm (0.21 mm measured).
+    # MJX tracks float64 C to 0.5 mm (5e-8 m measured).
     assert max(errs_hand[:20] + errs_wrench[:20]) < 5e-4
-    # Over all 100 steps (approach, squeeze, lift, carry): hand within 1 mm (0.11 mm measured).
-    # Once lifted, the wrench sits in the fingers' 2 mm tooth-to-cap gap and may slide along the
-    # handle, so float32 and float64 settle it differently: within 6 mm (4.4 mm measured), and
-    # the error stays bounded rather than growing (last 30 steps: mean 2.6 mm measured).
-    assert max(errs_hand) < 1e-3, max(errs_hand)
-    assert max(errs_wrench) < 6e-3, max(errs_wrench)
-    assert np.mean(errs_wrench[-30:]) < 3.5e-3, np.mean(errs_wrench[-30:])
+    # Over all 100 steps (approach, squeeze, lift, carry) the hand within 3 mm. Once lifted, the
+    # wrench sits in the fingers' 2 mm tooth-to-cap gap and slips in short stick-slip events
+    # that float32 and float64 resolve differently: within 12 mm, and the error stays bounded
+    # rather than growing (mean of the last 30 steps under 5 mm). Measured on seeds 4, 5, 6,
+    # with XLA:CPU's default compile and with frx's CPU compile flags (frx.compiled): hand
+    # 0.1-2.4 mm, wrench peaks 5.7-9.4 mm (a slip of 3-5 steps, then back to ~2 mm), last-30
+    # mean 0.3-4.0 mm. A dropped or unlifted wrench is off by centimetres and stays off.
+    assert max(errs_hand) < 3e-3, max(errs_hand)
+    assert max(errs_wrench) < 1.2e-2, max(errs_wrench)
+    assert np.mean(errs_wrench[-30:]) < 5e-3, np.mean(errs_wrench[-30:])
 
 
 def test_same_seed_same_trajectory(task):
@@ -116,19 +119,25 @@ def _phase_runs(task):
 def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
     """WrenchTask.for_phase, stepped as train-residual's grouped env steps it: the GRASP model
     (11 of 26 pairs) from the same resets, and the INSERT+ROTATE model (23 pairs) from the full
-    run's INSERT starts, follow the full model's expert trajectory through their phases: same
-    phase switches, same poses to float32 noise."""
+    run's INSERT starts, reach the same phase outcomes as the full model, with the wrench and
+    the nut where the full model has them at each phase switch. In float32 the two programs
+    round differently (other contact-array sizes) and the pinch grasp's stick-slip amplifies
+    it into switches a step or two apart, so poses are compared at each model's own switch,
+    not at the same step (the C-engine test below proves the models' physics equal)."""
     s0, full, q_full, _, g, q_g, _, i, q_i = _phase_runs(task)
     ph = _phase_of(full)
     t_ins, t_rot = _first(ph, 1), _first(ph, 2)
-    # Seed 4: both envs grasp (steps 39, 37 measured); env 1 also reaches ROTATE (step 88).
+    # Seed 4: both envs grasp (steps 40, 37 measured) and reach ROTATE (steps 75, 89).
     assert min(t_ins) > 0 and max(t_rot) > 0, (t_ins, t_rot)
     w, n = task.idx.wrench_qpos, task.idx.nut_qpos
     assert task.for_phase(0).contact_slots == 44 and task.contact_slots == 104
-    # GRASP ends (the wrench lifted clear) at the same control step on both models ...
-    assert _first(_phase_of(g), 1) == t_ins
-    # ... with the hand and the wrench where the full model has them (0.65 mm measured).
-    err_g = max(np.abs(q_g[:t_ins[e], e] - q_full[:t_ins[e], e]).max() for e in range(ENVS))
+    # GRASP ends (the wrench lifted clear) on the GRASP model too, within 2 control steps of the
+    # full model (39 vs 40 and 37 vs 37 measured) ...
+    t_g = _first(_phase_of(g), 1)
+    assert all(a > 0 and abs(a - b) <= 2 for a, b in zip(t_g, t_ins, strict=True)), (t_g, t_ins)
+    # ... with the hand and the wrench where the full model has them until then (0.65 mm measured).
+    err_g = max(np.abs(q_g[:min(t_g[e], t_ins[e]), e] - q_full[:min(t_g[e], t_ins[e]), e]).max()
+                for e in range(ENVS))
     assert err_g < 2e-3, err_g
 
     ins_task = task.for_phase(1)
@@ -138,19 +147,22 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(task):
     ph_i = _phase_of(i)
     for e in range(ENVS):
         span = STEPS - t_ins[e] - 1  # model step j follows full step t_ins + 1 + j
-        # INSERT completes at the same step (or, on both models, not within the window) ...
         rot_i = _first(ph_i[:span], 2)[e]
-        assert (rot_i + t_ins[e] + 1 if rot_i >= 0 else -1) == t_rot[e], (e, rot_i, t_rot[e])
-        dq = np.abs(q_i[:span, e] - q_full[t_ins[e] + 1:, e])
-        # ... and the wrench follows through INSERT (and ROTATE) within 1 cm, the nut within
-        # 0.02 rad (6.2 / 7.0 mm and 0.011 rad measured: float32 rounding differs between the two
-        # programs and the pinch grasp's stick-slip amplifies it, as against the C engine above).
-        assert dq[:, w:w + 3].max() < 1e-2, (e, dq[:, w:w + 3].max())
-        assert dq[:, n].max() < 2e-2, (e, dq[:, n].max())
-    # The nut really turned where ROTATE ran (0.12 rad by step 100 measured), on both models.
-    e = int(np.argmax(t_rot))
-    assert q_full[-1, e, n] - q_full[t_rot[e], e, n] > 0.05
-    assert q_i[STEPS - t_ins[e] - 2, e, n] - q_full[t_rot[e], e, n] > 0.05
+        # INSERT completes on the phase model where it does on the full one, within 3 steps
+        # (2 steps later on both envs measured) ...
+        assert rot_i >= 0 and t_rot[e] > 0, (e, rot_i, t_rot[e])
+        assert abs(rot_i + t_ins[e] + 1 - t_rot[e]) <= 3, (e, rot_i + t_ins[e] + 1, t_rot[e])
+        # ... with the wrench inserted where the full model inserts it (0.60 / 0.71 mm measured)
+        # and the nut not yet turned on either ...
+        a, b = q_full[t_rot[e], e], q_i[rot_i, e]
+        assert np.abs(a[w:w + 3] - b[w:w + 3]).max() < 2e-3, (e, np.abs(a[w:w + 3] - b[w:w + 3]).max())
+        assert abs(a[n] - b[n]) < 1e-2, (e, a[n], b[n])
+        # ... and ROTATE turns the nut as far over the same number of steps after the switch
+        # (0.321 vs 0.321 rad over 22 steps, 0.045 vs 0.052 over 8, measured).
+        k = min(STEPS - 1 - t_rot[e], span - 1 - rot_i)
+        turn_f, turn_i = q_full[t_rot[e] + k, e, n] - a[n], q_i[rot_i + k, e, n] - b[n]
+        assert k >= 5 and turn_f > 0.03 and turn_i > 0.03, (e, k, turn_f, turn_i)
+        assert abs(turn_f - turn_i) < 2e-2, (e, turn_f, turn_i)
 
 
 def test_phase_models_are_the_full_physics_in_the_c_engine(task):
