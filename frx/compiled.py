@@ -48,4 +48,3 @@ def release_if_many_maps(limit: int = 25_000) -> bool:
     jax.clear_caches()
     gc.collect()
     return True
-

@@ -1,7 +1,7 @@
 import os
 import time
 
-from frx.compiled import use_cpu_compile_flags
+from frx.compiled import release_if_many_maps, use_cpu_compile_flags
 
 # The CPU compile flags `frx` runs with (frx.compiled): nearly all of the suite's time is XLA
 # compiling MJX programs. Set before JAX starts its backend; `frx` subprocesses inherit them.
@@ -9,8 +9,6 @@ use_cpu_compile_flags()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
-
-from frx.compiled import release_if_many_maps  # noqa: E402
 
 # Persist XLA compilations between test runs and between the `frx` subprocesses some tests start:
 # the MJX step costs ~40 s to compile on a CPU.
