@@ -48,3 +48,19 @@ def release_if_many_maps(limit: int = 25_000) -> bool:
     jax.clear_caches()
     gc.collect()
     return True
+
+
+def fresh_staging_caches() -> None:
+    """Empty JAX's tracing and lowering caches (not the compiled executables, which stay callable).
+
+    They are bounded LRUs, so in a long process (`frx backward`, `frx reproduce`, the test suite)
+    a program traced after much history can find an entry it would share evicted mid-lowering:
+    it then lowers to a different module (measured: 51 against 44 copies of one helper in the PPO
+    update), the persistent compilation cache misses and the program compiles again (minutes on
+    a CPU). Called at each stage's start, every stage lowers its programs as a fresh process does.
+    """
+    from jax._src import util  # no public API empties these without the executables
+
+    clear = getattr(util, "clear_all_caches", None)
+    if clear is not None:
+        clear()

@@ -299,6 +299,7 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
     """Run `stage` once per config (one per phase asked for): refuse bad requests and missing or
     damaged inputs first, skip outputs that are up to date, then run and write each manifest."""
     from frx import config, manifest
+    from frx.compiled import fresh_staging_caches
 
     t0 = time.time()
     jobs = [Job(stage, c, force, dict(options or {})) for c in cfgs]
@@ -323,6 +324,7 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
     if not pending:
         return
     run = stage.function()
+    fresh_staging_caches()
     metrics = run(pending) if stage.grouped else [run(job) for job in pending]
     if not stage.tracked:
         return

@@ -66,6 +66,14 @@ def smoke_upstream(tmp_path_factory):
     return build_upstream(base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base)
 
 
+@pytest.fixture(scope="session")
+def residual_program(smoke_upstream):
+    """The G = 1 train-residual programs compiled (tests/smoke_run.py), once for all workers."""
+    from smoke_run import residual_program as compile_once
+
+    compile_once(smoke_upstream.parent)
+
+
 # Under `pytest -n 2 --dist loadfile --no-loadscope-reorder` (the Makefile's test command) whole
 # files go to the workers in this order, each worker taking the next file when it has at most 2
 # tests left: the smoke chain first (the suite's longest: its tests share one run directory and

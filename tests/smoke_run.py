@@ -48,6 +48,22 @@ def build_upstream(root: Path) -> Path:
     return run
 
 
+def residual_program(root: Path) -> None:
+    """The one-phase (G = 1) train-residual programs (reset + PPO update, ~3 min of compile
+    here), compiled once per test session into the persistent compilation cache by whichever
+    worker asks first, on a scratch copy of the upstream; the other waits, then reads them from
+    the cache. `backward` (the chain) and the crash and NaN tests (the other worker) all train
+    one phase at a time with them, and would otherwise compile them at once on both workers."""
+    with open(root / "residual_program.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        done = root / "residual_program" / "DONE"
+        if not done.exists():
+            shutil.rmtree(done.parent, ignore_errors=True)
+            run = upstream_copy(root / "upstream", done.parent)
+            frx("train-residual", "--phase", "2", "reward=constant", "residual.iters=1", f"run_dir={run}")
+            done.write_text("compiled\n")
+
+
 def upstream_copy(run_dir: Path, dest: Path, names=UPSTREAM) -> Path:
     """A run directory holding only the demos and bases (or `names`) of a smoke run."""
     dest.mkdir()

@@ -146,7 +146,7 @@ def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_
     assert np.abs(a[1][0][0] - a[0][0][0]).max() > 0  # the iteration stepped the envs
 
 
-def test_backward(run_dir):
+def test_backward(run_dir, residual_program):
     r = _frx("backward", f"run_dir={run_dir}")
     for k in (1, 2):
         q = json.loads((run_dir / "predictor" / f"phase_{k}" / "metrics.json").read_text())["test"]

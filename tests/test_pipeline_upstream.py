@@ -29,17 +29,6 @@ def run_dir(smoke_upstream, tmp_path_factory):
     return _upstream_copy(smoke_upstream, tmp_path_factory.mktemp("smoke_side") / "run")
 
 
-def test_ablate_base_rows_come_from_training_starts(run_dir):
-    # The trained base's rows alone (no variant to train): the recipe and its raw weights.
-    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[]")
-    a = json.loads((run_dir / "ablate_base" / "ablation.json").read_text())
-    assert set(a["success"]) == {"recipe", "no_ema"} and a["phases"] == ["grasp", "insert", "rotate"]
-    assert a["split"].startswith("training starts")
-    for row in a["success"].values():
-        assert all(0.0 <= row[g] <= 1.0 for g in a["phases"]) and len(row["final_loss"]) == 3
-    assert "| no_ema | ema=0.0 |" in (run_dir / "ablate_base" / "ablation.md").read_text()
-
-
 RESIDUAL_ARGS = ["train-residual", "--phase", "2", "reward=constant", "residual.iters=5",
                  "residual.checkpoint_every=1"]
 
@@ -52,38 +41,6 @@ def _chunks_done(ckpt):
         return int((checkpoints.load_meta(ckpt) or {}).get("chunks_done", 0))
     except OSError:  # caught between the checkpoint's two renames
         return 0
-
-
-def test_sigkill_three_times_then_resume_is_bit_identical(run_dir, tmp_path):
-    """A real SIGKILL, three times, of a stage whose checkpoints come fast (train-base: one every
-    2 steps here, 6 chunks), anywhere inside a chunk or a checkpoint write; the resumed run ends
-    with the uninterrupted run's four policies, EMA and raw weights, bit for bit."""
-    ref = _upstream_copy(run_dir, tmp_path / "ref", ("demos",))
-    _frx(*BASE_ARGS, f"run_dir={ref}")
-    run = _upstream_copy(run_dir, tmp_path / "killed", ("demos",))
-    ckpt = run / "base" / "ckpt"
-    rng = random.Random()
-    targets = sorted(rng.sample(range(1, 6), 3))  # checkpoints after chunks 1..5 of 6
-    killed_at = []
-    for target in targets:
-        p = subprocess.Popen([sys.executable, "-m", "frx.cli", *BASE_ARGS, f"run_dir={run}",
-                              "scale=smoke"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        while p.poll() is None and _chunks_done(ckpt) < target:
-            time.sleep(0.02)
-        time.sleep(rng.uniform(0.0, 0.3))  # anywhere inside the next chunk or checkpoint write
-        p.send_signal(signal.SIGKILL)
-        p.wait()
-        killed_at.append((target, p.returncode, _chunks_done(ckpt)))
-    assert any(rc == -signal.SIGKILL for _, rc, _ in killed_at), killed_at
-    r = _frx(*BASE_ARGS, f"run_dir={run}")
-    assert "resumed from" in r.stdout or any(done == 0 for *_, done in killed_at), (r.stdout, killed_at)
-    for name in ("phase_1", "phase_2", "phase_3", "e2e"):
-        for which in ("params", "params_raw"):
-            a, b = _leaves(ref / "base" / name / which), _leaves(run / "base" / name / which)
-            assert [k for k, _ in a] == [k for k, _ in b]
-            for (k, x), (_, y) in zip(a, b, strict=True):
-                assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, which, k, killed_at)
-    assert not ckpt.exists()  # the policies are saved: nothing left to resume
 
 
 class _Crash(BaseException):
@@ -110,8 +67,8 @@ def _crash_on_rename(monkeypatch, n: int, after: bool):
     monkeypatch.setattr(checkpoints, "Path", CrashingPath)
 
 
-def test_train_residual_interrupted_anywhere_then_resumed_is_bit_identical(run_dir, tmp_path,
-                                                                          monkeypatch):
+def test_train_residual_interrupted_anywhere_then_resumed_is_bit_identical(run_dir, tmp_path, monkeypatch,
+                                                                          residual_program):
     """train-residual stopped three times (in this process, reusing its compiled program), in
     each window of a checkpoint write, then resumed: every run resumes from the last complete
     checkpoint, and the end is bit for bit the uninterrupted run's checkpoint and parameters.
@@ -152,7 +109,8 @@ def test_train_residual_interrupted_anywhere_then_resumed_is_bit_identical(run_d
     assert not (out / "ckpt.old").exists() and not (out / "ckpt.tmp").exists()
 
 
-def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameters(run_dir, tmp_path):
+def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameters(run_dir, tmp_path,
+                                                                                  residual_program):
     run = _upstream_copy(run_dir, tmp_path / "run")
     bank = run / "demos" / "start_insert.npz"
     with np.load(bank) as z:
@@ -171,7 +129,8 @@ def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameter
         assert np.isfinite(np.asarray(x)).all(), k
 
 
-def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(run_dir, tmp_path, monkeypatch):
+def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(run_dir, tmp_path, monkeypatch,
+                                                                    residual_program):
     from frx.stages import train_residual
 
     run = _upstream_copy(run_dir, tmp_path / "run")
@@ -202,3 +161,46 @@ def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(run_dir, tmp
     assert len(checkpoints.load_meta(out / "ckpt")["rows"]) == 2
     for k, x in _leaves(out / "ckpt"):
         assert np.isfinite(np.asarray(x)).all() or not np.issubdtype(np.asarray(x).dtype, np.floating), k
+
+
+def test_ablate_base_rows_come_from_training_starts(run_dir):
+    # The trained base's rows alone (no variant to train): the recipe and its raw weights.
+    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[]")
+    a = json.loads((run_dir / "ablate_base" / "ablation.json").read_text())
+    assert set(a["success"]) == {"recipe", "no_ema"} and a["phases"] == ["grasp", "insert", "rotate"]
+    assert a["split"].startswith("training starts")
+    for row in a["success"].values():
+        assert all(0.0 <= row[g] <= 1.0 for g in a["phases"]) and len(row["final_loss"]) == 3
+    assert "| no_ema | ema=0.0 |" in (run_dir / "ablate_base" / "ablation.md").read_text()
+
+
+def test_sigkill_three_times_then_resume_is_bit_identical(run_dir, tmp_path):
+    """A real SIGKILL, three times, of a stage whose checkpoints come fast (train-base: one every
+    2 steps here, 6 chunks), anywhere inside a chunk or a checkpoint write; the resumed run ends
+    with the uninterrupted run's four policies, EMA and raw weights, bit for bit."""
+    ref = _upstream_copy(run_dir, tmp_path / "ref", ("demos",))
+    _frx(*BASE_ARGS, f"run_dir={ref}")
+    run = _upstream_copy(run_dir, tmp_path / "killed", ("demos",))
+    ckpt = run / "base" / "ckpt"
+    rng = random.Random()
+    targets = sorted(rng.sample(range(1, 6), 3))  # checkpoints after chunks 1..5 of 6
+    killed_at = []
+    for target in targets:
+        p = subprocess.Popen([sys.executable, "-m", "frx.cli", *BASE_ARGS, f"run_dir={run}",
+                              "scale=smoke"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while p.poll() is None and _chunks_done(ckpt) < target:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.3))  # anywhere inside the next chunk or checkpoint write
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        killed_at.append((target, p.returncode, _chunks_done(ckpt)))
+    assert any(rc == -signal.SIGKILL for _, rc, _ in killed_at), killed_at
+    r = _frx(*BASE_ARGS, f"run_dir={run}")
+    assert "resumed from" in r.stdout or any(done == 0 for *_, done in killed_at), (r.stdout, killed_at)
+    for name in ("phase_1", "phase_2", "phase_3", "e2e"):
+        for which in ("params", "params_raw"):
+            a, b = _leaves(ref / "base" / name / which), _leaves(run / "base" / name / which)
+            assert [k for k, _ in a] == [k for k, _ in b]
+            for (k, x), (_, y) in zip(a, b, strict=True):
+                assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, which, k, killed_at)
+    assert not ckpt.exists()  # the policies are saved: nothing left to resume
