@@ -76,11 +76,13 @@ def residual_program(smoke_upstream):
 
 # Under `pytest -n 2 --dist loadfile --no-loadscope-reorder` (the Makefile's test command) whole
 # files go to the workers in this order, each worker taking the next file when it has at most 2
-# tests left: the smoke chain first (the suite's longest: its tests share one run directory and
-# run in order in one process; its first test builds the shared demos and bases), test_dynamics on
-# the other worker meanwhile, then the second pipeline file there (the demos and bases are made by
-# then), then the rest on whichever worker is free.
-_ORDER = ("test_pipeline.py", "test_dynamics.py", "test_pipeline_upstream.py")
+# tests left. The smoke chain goes first, to one worker (the suite's longest: its tests share one
+# run directory and run in order in one process; its first test builds the shared demos and
+# bases). The other worker meanwhile runs files that need no demos (PPO, predictor), then the
+# second pipeline file, whose first test compiles the one-phase residual programs that the
+# chain's `backward` then reads from the cache, then test_dynamics (on the demos), then the rest.
+_ORDER = ("test_pipeline.py", "test_ppo.py", "test_foresight.py", "test_pipeline_upstream.py",
+          "test_dynamics.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -76,12 +76,21 @@ def test_random_shift_is_training_only_and_identity_at_zero():
     assert not np.allclose(np.asarray(pol.sample_chunk(params, shifted, key)), a)
 
 
+# The EMA, normalisation and resume tests train one group shape (G = 2, same steps, batch,
+# schedule and chunk): one compiled training program for the three (each is ~15 s on a CPU).
+STEPS, BATCH, CHUNK = 40, 8, 10
+RAW = tb.Recipe(steps=STEPS, batch=BATCH, lr=1e-3, ema=0.0)
+EMA_NORM = tb.Recipe(steps=STEPS, batch=BATCH, lr=1e-3, ema=0.9, normalize=True)
+
+
+def _train(arrays, table, frames, **kw):
+    return tb.train_group(FLOW, arrays, table, frames, _group([RAW, EMA_NORM], len(table["t"])), seed=0,
+                          chunk=CHUNK, **kw)
+
+
 def test_ema_weights_are_saved_and_loaded(tmp_path):
     arrays, table, frames, _ = _synthetic()
-    n = len(table["t"])
-    raw_r = tb.Recipe(steps=40, batch=16, lr=1e-3, ema=0.0)
-    ema_r = tb.Recipe(steps=40, batch=16, lr=1e-3, ema=0.9)
-    saved, _, raw = tb.train_group(FLOW, arrays, table, frames, _group([raw_r, ema_r], n), seed=0, chunk=20)
+    saved, _, raw = _train(arrays, table, frames)
     leaves = lambda t: jax.tree.leaves(t)  # noqa: E731
     # ema = 0 saves the raw weights; ema > 0 saves something else (the average).
     for s, r in zip(leaves(saved[0]["params"]), leaves(jax.tree.map(lambda x: x[0], raw)), strict=True):
@@ -100,21 +109,21 @@ def test_ema_weights_are_saved_and_loaded(tmp_path):
 
 def test_normalisation_statistics_come_from_the_data():
     arrays, table, frames, act = _synthetic()
-    r = tb.Recipe(steps=2, batch=8, normalize=True)
-    saved, _, _ = tb.train_group(FLOW, arrays, table, frames, _group([r], len(table["t"])), seed=0, chunk=2)
+    saved, _, _ = _train(arrays, table, frames)
     flat = act[table["t"], table["ep"]]
-    np.testing.assert_allclose(np.asarray(saved[0]["norm"]["action_mean"]), flat.mean(0), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(saved[0]["norm"]["action_std"]), np.maximum(flat.std(0), 1e-2),
+    np.testing.assert_allclose(np.asarray(saved[1]["norm"]["action_mean"]), flat.mean(0), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(saved[1]["norm"]["action_std"]), np.maximum(flat.std(0), 1e-2),
                                atol=1e-5)
+    # A recipe without normalisation keeps the identity statistics.
+    np.testing.assert_array_equal(np.asarray(saved[0]["norm"]["action_mean"]), np.zeros(7))
+    np.testing.assert_array_equal(np.asarray(saved[0]["norm"]["action_std"]), np.ones(7))
 
 
 def test_a_killed_training_resumes_from_its_checkpoint(tmp_path):
     """A run stopped after its checkpoint and started again ends where an uninterrupted run
     ends: same weights (exactly: the same program from the same state)."""
     arrays, table, frames, _ = _synthetic()
-    r = tb.Recipe(steps=40, batch=8, lr=1e-3, ema=0.9)
-    group = _group([r], len(table["t"]))
-    whole, _, _ = tb.train_group(FLOW, arrays, table, frames, group, seed=0, chunk=10)
+    whole, _, _ = _train(arrays, table, frames)
 
     class Killed(Exception):
         pass
@@ -125,13 +134,12 @@ def test_a_killed_training_resumes_from_its_checkpoint(tmp_path):
 
     ckpt = tmp_path / "ckpt"
     try:
-        tb.train_group(FLOW, arrays, table, frames, group, seed=0, chunk=10, ckpt=ckpt, ckpt_every=2,
-                       on_chunk=kill_after_two)
+        _train(arrays, table, frames, ckpt=ckpt, ckpt_every=2, on_chunk=kill_after_two)
     except Killed:
         pass
     assert checkpoints.load_meta(ckpt)["chunks_done"] == 2
-    resumed, metrics, _ = tb.train_group(FLOW, arrays, table, frames, group, seed=0, chunk=10, ckpt=ckpt,
-                                         ckpt_every=2)
+    resumed, metrics, _ = _train(arrays, table, frames, ckpt=ckpt, ckpt_every=2)
     assert [s for s, _ in metrics[0]["loss_curve"]] == [10, 20, 30, 40]
-    for a, b in zip(jax.tree.leaves(whole[0]), jax.tree.leaves(resumed[0]), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    for g in range(2):
+        for a, b in zip(jax.tree.leaves(whole[g]), jax.tree.leaves(resumed[g]), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)

@@ -87,8 +87,12 @@ def _small_net():
                        mlp_sizes=(64, 64), init_log_std=-0.7)
 
 
+# The warm-up and grouped tests' ungrouped update is one program (same env, net and config).
+SMALL = ppo.PPOConfig(num_envs=8, rollout_len=8, epochs=2, minibatches=2, lr=1e-3)
+
+
 def test_critic_only_warmup_freezes_actor_and_trains_critic():
-    cfg = ppo.PPOConfig(num_envs=8, rollout_len=16, epochs=2, minibatches=2, lr=1e-3)
+    cfg = SMALL
     env, net = _reach_env(cfg.num_envs), _small_net()
     ts = ppo.init(jax.random.PRNGKey(0), env, net, cfg)
     update, tx = ppo.make_update(env, net, cfg)
@@ -140,7 +144,7 @@ def test_zero_initialised_residual_leaves_base_action_unchanged():
 def test_grouped_update_equals_independent_runs():
     """G runs in one program (what trains the three phases' residuals at once) compute, group by
     group, what G separate runs from the same keys compute: own optimiser, minibatches, losses."""
-    cfg = ppo.PPOConfig(num_envs=8, rollout_len=8, epochs=2, minibatches=2, lr=1e-3)
+    cfg = SMALL
     env, net = _reach_env(cfg.num_envs), _small_net()
     grouped_env = ppo.Env(jax.vmap(env.reset, in_axes=(0, None)), jax.vmap(env.step))
     keys = jp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(7)])

@@ -16,7 +16,9 @@ from frx.sim.expert import Expert
 from frx.sim.wrench_task import INSERT, ROTATE, WrenchTask
 
 
-def _expert_chunk(task: WrenchTask, expert: Expert, steps: int):
+def expert_rollout(task: WrenchTask, expert: Expert, steps: int):
+    """The expert from a batch of resets for `steps` control steps, as one compiled program:
+    (final state, INSERT and ROTATE boundary states, per-step records)."""
     batched = task.batched
 
     def body(carry, _):
@@ -28,7 +30,8 @@ def _expert_chunk(task: WrenchTask, expert: Expert, steps: int):
         to2 = (nxt.phase == ROTATE) & (state.phase < ROTATE)
         pick = lambda m, a, b: jax.tree.map(lambda x, y: jp.where(  # noqa: E731
             m.reshape(m.shape + (1,) * (x.ndim - 1)), x, y), a, b)
-        rec = (state.data.qpos, state.data.qvel, state.phase, action, state.done)
+        # ctrl: the servo targets this step applied (what a C-engine replay of the episode needs).
+        rec = (state.data.qpos, state.data.qvel, state.phase, action, state.done, nxt.data.ctrl)
         return (nxt, pick(to1, nxt, bank1), pick(to2, nxt, bank2)), rec
 
     @jax.jit
@@ -70,7 +73,7 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
     out_dir.mkdir(parents=True, exist_ok=True)
     expert = Expert(task)
     steps = sum(task.config.horizons)
-    rollout = _expert_chunk(task, expert, steps)
+    rollout = expert_rollout(task, expert, steps)
     total = episodes + heldout
     all_keys = episode_keys(seed, episodes, heldout)
     starts, finals, banks1, banks2, recs = [], [], [], [], []
@@ -112,10 +115,10 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
         metrics["heldout"]["key_stream"] = f"PRNGKey(seed + {HELDOUT_SEED_OFFSET})"
     metrics["wall_time_s"] = time.time() - t0
     if save_demos:
-        qpos, qvel, phase, action, done = (np.concatenate([r[j] for r in recs], axis=1)[:, :episodes]
-                                           for j in range(5))
+        qpos, qvel, phase, action, done, ctrl = (np.concatenate([r[j] for r in recs], axis=1)[:, :episodes]
+                                                 for j in range(6))
         state_io.save_arrays(out_dir / "demos.npz", dict(
-            qpos=qpos, qvel=qvel, phase=phase, action=action, done=done, variant=variants,
+            qpos=qpos, qvel=qvel, phase=phase, action=action, done=done, ctrl=ctrl, variant=variants,
             mocap_pos=final["data.mocap_pos"], mocap_quat=final["data.mocap_quat"],
             bolt_pos=final["bolt_pos"],
             success=final["success"]))
