@@ -18,9 +18,10 @@ if _CACHE != "off":
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
-# FRX_TEST_COMPILE_LOG=FILE: one line per traced / compiled program (test, event, program,
-# seconds). Almost all of the suite's time is XLA compiling MJX programs, so this is the map of
-# which tests compile which programs (and which share them): read it before adding a shape.
+# FRX_TEST_COMPILE_LOG=FILE: one line per traced / compiled program (time, test, event, program,
+# seconds, pytest-xdist worker; a compile's seconds include a persistent-cache read). Almost all
+# of the suite's time is XLA compiling MJX programs, so this is the map of which tests compile
+# which programs (and which share them): read it before adding a shape.
 _COMPILE_LOG = os.environ.get("FRX_TEST_COMPILE_LOG")
 _current = {"test": "(collection)"}
 
@@ -29,7 +30,7 @@ def _log_event(event, secs, **kw):
     if event.endswith(("backend_compile_duration", "jaxpr_trace_duration")):
         with open(_COMPILE_LOG, "a") as f:
             f.write(f"{time.time():.1f}\t{_current['test']}\t{event.rsplit('/', 1)[-1]}\t"
-                    f"{kw.get('fun_name', '?')}\t{secs:.2f}\n")
+                    f"{kw.get('fun_name', '?')}\t{secs:.2f}\t{os.environ.get('PYTEST_XDIST_WORKER', '-')}\n")
 
 
 if _COMPILE_LOG:
