@@ -129,13 +129,6 @@ def _jit_reset(env: Env):
     return jax.jit(env.reset)
 
 
-@functools.cache
-def _jit_init(net: ActorCritic):
-    """The network's initialiser as one compiled program (eagerly, every layer shape and random
-    op compiles on its own)."""
-    return jax.jit(jax.vmap(lambda k, c, o, s: net.init(k, c, jax.tree.map(lambda x: x[None], o), s[None])))
-
-
 def _split(keys: jax.Array, n: int) -> list[jax.Array]:
     """`jax.random.split(key, n)` for each group's key: n arrays of [G, ...]."""
     return list(jp.moveaxis(jax.vmap(lambda k: jax.random.split(k, n))(keys), 1, 0))
@@ -164,7 +157,8 @@ def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = 
     env_state, obs = _jit_reset(env)(k_env, ctx)
     carry = jax.tree.map(lambda x: jp.broadcast_to(x, (groups,) + x.shape), net.initial_carry(cfg.num_envs))
     start = jp.ones((groups, cfg.num_envs), bool)
-    params = _jit_init(net)(k_net, carry, obs, start)
+    params = jax.vmap(lambda k, c, o, s: net.init(k, c, jax.tree.map(lambda x: x[None], o), s[None]))(
+        k_net, carry, obs, start)
     return _strong(TrainState(params, env_state, obs, carry, start, k_next,
                               jp.zeros((groups, cfg.num_envs))))
 

@@ -21,7 +21,7 @@ from frx.foresight.predictor import VIEWS, FitConfig, ForesightPredictor, fit, p
 def init_params(net: ForesightPredictor, images: dict, base_params=None, seed: int = 0):
     """Fresh params; with `base_params`, each view's trunk starts from the base policy's trunk
     for that view (the stand-in for the paper's pretrained DINOv2, fine-tuned here)."""
-    params = jax.jit(net.init)(jax.random.PRNGKey(seed), {v: jp.asarray(images[v][:1]) for v in VIEWS})
+    params = net.init(jax.random.PRNGKey(seed), {v: jp.asarray(images[v][:1]) for v in VIEWS})
     if base_params is not None:
         enc = base_params["params"]["enc"]
         inner = dict(params["params"])

@@ -219,11 +219,9 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
 
     keys = jax.random.split(jax.random.PRNGKey(seed), G)
     obs0 = {"third": frames["third"][:1], "wrist": frames["wrist"][:1], "proprio": frames["proprio"][:1]}
-    # One compiled program per initialiser, not one per layer shape and random op (eagerly, a
-    # fresh CPU process compiled ~30 of them for these inits).
-    params = jax.jit(jax.vmap(lambda k, o: policy.init(k, o)["params"], in_axes=(0, None)))(keys, obs0)
+    params = jax.vmap(lambda k: policy.init(k, obs0)["params"])(keys)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(_schedule(base, steps)))
-    opt_state = jax.jit(jax.vmap(opt.init))(params)
+    opt_state = jax.vmap(opt.init)(params)
     ema_decay = jp.asarray([r.ema for r in group.recipes], jp.float32)
     shifts = jp.asarray([r.shift for r in group.recipes], jp.int32)
     state = (params, opt_state, params, jp.zeros((), jp.int32), keys)
