@@ -51,16 +51,24 @@ def release_if_many_maps(limit: int = 25_000) -> bool:
 
 
 def fresh_staging_caches() -> None:
-    """Empty JAX's tracing and lowering caches (not the compiled executables, which stay callable).
+    """Empty JAX's tracing and lowering caches (not the compiled executables, which stay callable,
+    nor the eager ops' compiled primitives).
 
     They are bounded LRUs, so in a long process (`frx backward`, `frx reproduce`, the test suite)
     a program traced after much history can find an entry it would share evicted mid-lowering:
     it then lowers to a different module (measured: 51 against 44 copies of one helper in the PPO
     update), the persistent compilation cache misses and the program compiles again (minutes on
     a CPU). Called at each stage's start, every stage lowers its programs as a fresh process does.
+    The eager-op cache is kept: emptied, every `jnp` call outside jit compiled again after each
+    stage (measured in the test suite: ~3,000 extra small compiles).
     """
-    from jax._src import util  # no public API empties these without the executables
+    from jax._src import dispatch, util  # no public API empties these without the executables
 
-    clear = getattr(util, "clear_all_caches", None)
-    if clear is not None:
-        clear()
+    caches = getattr(util, "_caches", None)
+    if caches is None:
+        util.clear_all_caches()
+        return
+    keep = getattr(dispatch, "xla_primitive_callable", None)
+    for cache in list(caches):
+        if cache is not keep:
+            cache.cache_clear()

@@ -97,24 +97,34 @@ def test_mjx_matches_c_engine_over_100_expert_steps(demos):
         assert np.mean(errs_wrench[-30:]) < 5e-3, (e, np.mean(errs_wrench[-30:]))
 
 
+@functools.cache
+def _poisoned_rerun(demos):
+    """collect-demos' program re-run in this process on the demos' reset keys, env 1 started
+    with a NaN velocity: one run (220 steps of 6 envs, ~1 min here) for the two tests below."""
+    return demos.rerun(lambda s: s.replace(data=s.data.replace(qvel=s.data.qvel.at[1, 0].set(jp.nan))))
+
+
 def test_same_seed_same_trajectory(demos):
-    """collect-demos' program, run again in this process from the same reset keys, gives the
-    demos bit for bit; other keys give another trajectory."""
-    _, q = demos.rerun()
-    np.testing.assert_array_equal(q[:, :demos.episodes], demos.rec["qpos"])
+    """The same program from the same reset keys gives the demos, written by another process,
+    bit for bit (every env but the poisoned one, which the NaN test below proves isolated);
+    other keys give another trajectory."""
+    _, q = _poisoned_rerun(demos)
+    healthy = [e for e in range(demos.episodes) if e != 1]
+    np.testing.assert_array_equal(q[:, healthy], demos.rec["qpos"][:, healthy])
     assert np.abs(q[:, demos.episodes:] - q[:, :q.shape[1] - demos.episodes]).max() > 1e-3
 
 
 def test_nan_env_is_reset_and_counted_others_untouched(demos):
-    # env 1 starts with a NaN velocity.
-    final, q = demos.rerun(lambda s: s.replace(data=s.data.replace(qvel=s.data.qvel.at[1, 0].set(jp.nan))))
+    final, q = _poisoned_rerun(demos)
     assert np.all(np.isfinite(q))
     n = np.asarray(final.nan_resets)
     assert n[1] == 1 and (np.delete(n, 1) == 0).all(), n
     assert bool(final.done[1]) and not bool(final.success[1])  # counted as a failed episode
-    # The healthy envs are untouched, bit for bit, over the whole episode.
+    # The healthy envs are untouched, bit for bit, over the whole episode; the poisoned one
+    # left its demo's trajectory (reset, then frozen as done).
     healthy = [e for e in range(demos.episodes) if e != 1]
     np.testing.assert_array_equal(q[:, healthy], demos.rec["qpos"][:, healthy])
+    assert np.abs(q[:, 1] - demos.rec["qpos"][:, 1]).max() > 1e-3
 
 
 def _first(phases, k):
