@@ -34,18 +34,27 @@ def frx(*args) -> Result:
 UPSTREAM = ("demos", "base")
 
 
+def _once(root: Path, name: str, make) -> Path:
+    """root/name made by `make(path)` once per test session, whoever holds root/name.lock first;
+    the other worker waits for it (a DONE mark says it is whole)."""
+    root.mkdir(parents=True, exist_ok=True)
+    out = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (out / "DONE").exists():
+            shutil.rmtree(out, ignore_errors=True)
+            make(out)
+            (out / "DONE").write_text("made\n")
+    return out
+
+
 def build_upstream(root: Path) -> Path:
     """root/upstream: collect-demos then train-base, made once (whoever holds the lock first)."""
-    root.mkdir(parents=True, exist_ok=True)
-    run = root / "upstream"
-    with open(root / "upstream.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (run / "DONE").exists():
-            shutil.rmtree(run, ignore_errors=True)
-            frx("collect-demos", f"run_dir={run}")
-            frx("train-base", f"run_dir={run}")
-            (run / "DONE").write_text("demos and bases made\n")
-    return run
+    def make(run):
+        frx("collect-demos", f"run_dir={run}")
+        frx("train-base", f"run_dir={run}")
+
+    return _once(root, "upstream", make)
 
 
 def residual_program(root: Path) -> None:
@@ -54,14 +63,11 @@ def residual_program(root: Path) -> None:
     worker asks first, on a scratch copy of the upstream; the other waits, then reads them from
     the cache. `backward` (the chain) and the crash and NaN tests (the other worker) all train
     one phase at a time with them, and would otherwise compile them at once on both workers."""
-    with open(root / "residual_program.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        done = root / "residual_program" / "DONE"
-        if not done.exists():
-            shutil.rmtree(done.parent, ignore_errors=True)
-            run = upstream_copy(root / "upstream", done.parent)
-            frx("train-residual", "--phase", "2", "reward=constant", "residual.iters=1", f"run_dir={run}")
-            done.write_text("compiled\n")
+    def make(run):
+        upstream_copy(root / "upstream", run)
+        frx("train-residual", "--phase", "2", "reward=constant", "residual.iters=1", f"run_dir={run}")
+
+    _once(root, "residual_program", make)
 
 
 def upstream_copy(run_dir: Path, dest: Path, names=UPSTREAM) -> Path:

@@ -54,8 +54,7 @@ class Demos:
 
     def phase_first(self, k):
         """Per episode, the first step whose state (before the step) is in phase >= k."""
-        ph = self.rec["phase"]
-        return [int(np.argmax(ph[:, e] >= k)) if (ph[:, e] >= k).any() else -1 for e in range(ph.shape[1])]
+        return _first((self.rec["phase"] >= k).astype(np.int32), 1)
 
 
 @pytest.fixture(scope="module")
@@ -127,6 +126,10 @@ def test_nan_env_is_reset_and_counted_others_untouched(demos):
     assert np.abs(q[:, 1] - demos.rec["qpos"][:, 1]).max() > 1e-3
 
 
+def _phase_of(states):
+    return np.asarray(states.phase)  # [T, ENVS]
+
+
 def _first(phases, k):
     """Per env, the first control step whose state is in phase k (-1: never)."""
     return [int(np.argmax(phases[:, e] == k)) if (phases[:, e] == k).any() else -1
@@ -195,8 +198,7 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(demos):
     assert i.data._impl.contact.dist.shape == (STEPS, ENVS, 104)
     ph_i = _phase_of(i)
     for e in range(ENVS):
-        span = STEPS  # model step j follows full step t_ins + 1 + j
-        rot_i = _first(ph_i[:span], 2)[e]
+        rot_i = _first(ph_i, 2)[e]  # model step j follows full step t_ins + 1 + j
         # INSERT completes on the phase model where it does on the full one, within 3 steps ...
         assert rot_i >= 0 and t_rot[e] > 0, (e, rot_i, t_rot[e])
         assert abs(rot_i + t_ins[e] + 1 - t_rot[e]) <= 3, (e, rot_i + t_ins[e] + 1, t_rot[e])
@@ -214,10 +216,6 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(demos):
         turn_f, turn_i = q_full[t_rot[e] + k, e, n] - a[n], q_i[rot_i + k, e, n] - b[n]
         assert turn_f > 0.03 and turn_i > 0.03, (e, turn_f, turn_i)
         assert abs(turn_f - turn_i) < 2e-2, (e, turn_f, turn_i)
-
-
-def _phase_of(states):
-    return np.asarray(states.phase)  # [T, ENVS]
 
 
 def test_phase_models_are_the_full_physics_in_the_c_engine(demos):
