@@ -212,12 +212,14 @@ def main() -> None:
     import jax
 
     # Persist compilations across stages and runs: each stage re-traces the same MJX programs.
-    # FRX_JAX_CACHE=off turns it off.
+    # Every compile, however short: a fresh process otherwise compiles its few hundred eager ops
+    # again (a smoke train-base process: 23 s -> 16 s with them read back). FRX_JAX_CACHE=off
+    # turns it off.
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR",
                            os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
     if cache != "off":
         jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     try:
         code = run_cli(sys.argv[1:])
     except KeyboardInterrupt:

@@ -142,6 +142,12 @@ class Residual:
     # faster on a GPU); false trains them one after another in the program the foresight
     # residuals use, which on the CPU saves a whole compile.
     grouped: bool = True
+    # > 0: every train-residual program has this many groups, whatever the runs it trains: a
+    # lone run (backward's, one phase at a time) sits in group 0 and copies of it fill the rest,
+    # their results dropped. One compiled program then serves lone and grouped runs; on a CPU,
+    # where a compile costs minutes and the extra envs next to nothing, that saves a whole one.
+    # 0: a program per group count (the GPU's choice: copies there are real simulation work).
+    program_groups: int = num(0, ge=0, le=16, doc="groups per train-residual program (0: one per run)")
 
 
 @dataclass

@@ -16,7 +16,7 @@ import pytest  # noqa: E402
 _CACHE = os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))
 if _CACHE != "off":
     jax.config.update("jax_compilation_cache_dir", _CACHE)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # as frx.cli: every one
 
 # FRX_TEST_COMPILE_LOG=FILE: one line per traced / compiled program (time, test, event, program,
 # seconds, pytest-xdist worker; a compile's seconds include a persistent-cache read). Almost all
@@ -69,7 +69,7 @@ def smoke_upstream(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def residual_program(smoke_upstream):
-    """The G = 1 train-residual programs compiled (tests/smoke_run.py), once for all workers."""
+    """The train-residual programs compiled (tests/smoke_run.py), once for all workers."""
     from smoke_run import residual_program as compile_once
 
     compile_once(smoke_upstream.parent)
@@ -79,11 +79,12 @@ def residual_program(smoke_upstream):
 # files go to the workers in this order, each worker taking the next file when it has at most 2
 # tests left. The smoke chain goes first, to one worker (the suite's longest: its tests share one
 # run directory and run in order in one process; its first test builds the shared demos and
-# bases). The other worker meanwhile runs files that need no demos (PPO, predictor), then the
-# second pipeline file, whose first test compiles the one-phase residual programs that the
-# chain's `backward` then reads from the cache, then test_dynamics (on the demos), then the rest.
-_ORDER = ("test_pipeline.py", "test_ppo.py", "test_foresight.py", "test_pipeline_upstream.py",
-          "test_dynamics.py")
+# bases, its train-residual test compiles the residual programs every residual run shares). The
+# other worker meanwhile runs files that need no demos (PPO, predictor), then test_dynamics (on
+# the demos), then the second pipeline file (its residual runs read the chain's programs from
+# the cache), then the rest.
+_ORDER = ("test_pipeline.py", "test_ppo.py", "test_foresight.py", "test_dynamics.py",
+          "test_pipeline_upstream.py")
 
 
 def pytest_collection_modifyitems(items):

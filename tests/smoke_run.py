@@ -58,11 +58,12 @@ def build_upstream(root: Path) -> Path:
 
 
 def residual_program(root: Path) -> None:
-    """The one-phase (G = 1) train-residual programs (reset + PPO update, ~3 min of compile
-    here), compiled once per test session into the persistent compilation cache by whichever
-    worker asks first, on a scratch copy of the upstream; the other waits, then reads them from
-    the cache. `backward` (the chain) and the crash and NaN tests (the other worker) all train
-    one phase at a time with them, and would otherwise compile them at once on both workers."""
+    """The train-residual programs (reset + PPO update of the smoke preset's 3 groups, ~3 min
+    of compile here), compiled once per test session into the persistent compilation cache by
+    whichever worker asks first, on a scratch copy of the upstream; the other waits, then reads
+    them from the cache. Every residual run of the suite uses them (the chain's train-residual
+    and backward, the crash and NaN tests on the other worker: a lone phase is padded into the
+    3 groups), and both workers would otherwise compile them at once."""
     def make(run):
         upstream_copy(root / "upstream", run)
         frx("train-residual", "--phase", "2", "reward=constant", "residual.iters=1", f"run_dir={run}")

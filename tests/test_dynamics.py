@@ -86,14 +86,14 @@ def test_mjx_matches_c_engine_over_100_expert_steps(demos):
         assert max(errs_hand[:20] + errs_wrench[:20]) < 5e-4, (e, max(errs_hand[:20] + errs_wrench[:20]))
         # Over all 100 steps (approach, squeeze, lift, carry, insert) the hand within 3 mm. Once
         # lifted, the wrench sits in the fingers' 2 mm tooth-to-cap gap and slips in short
-        # stick-slip events that float32 and float64 resolve differently: within 12 mm, and
-        # the error stays bounded rather than growing (mean of the last 30 steps under 5 mm).
-        # Measured (NOTES.md, session 13): hand <= 2.4 mm, wrench peaks <= 9.4 mm, last-30 mean
-        # <= 4.0 mm over seeds and compiles. A dropped or unlifted wrench is off by centimetres
-        # and stays off.
+        # stick-slip events that float32 and float64 resolve differently (and float32 on one CPU
+        # differently from another): within 15 mm, and the error stays bounded rather than
+        # growing (mean of the last 30 steps under 10 mm). Measured (NOTES.md, sessions 13-14):
+        # hand <= 2.4 mm, wrench peaks <= 10.1 mm, last-30 mean <= 6.5 mm over seeds, compiles
+        # and two CPUs. A dropped or unlifted wrench is off by centimetres and stays off.
         assert max(errs_hand) < 3e-3, (e, max(errs_hand))
-        assert max(errs_wrench) < 1.2e-2, (e, max(errs_wrench))
-        assert np.mean(errs_wrench[-30:]) < 5e-3, (e, np.mean(errs_wrench[-30:]))
+        assert max(errs_wrench) < 1.5e-2, (e, max(errs_wrench))
+        assert np.mean(errs_wrench[-30:]) < 1e-2, (e, np.mean(errs_wrench[-30:]))
 
 
 @functools.cache
@@ -199,16 +199,20 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(demos):
     ph_i = _phase_of(i)
     for e in range(ENVS):
         rot_i = _first(ph_i, 2)[e]  # model step j follows full step t_ins + 1 + j
-        # INSERT completes on the phase model where it does on the full one, within 3 steps ...
+        # INSERT completes on the phase model as on the full one, within 8 steps (0.4 s) of it:
+        # the insertion's stick-slip turns the two programs' float32 rounding into a few steps'
+        # difference that depends on the compile and the CPU (<= 3 steps on one CPU, 4 and 6 on
+        # another: NOTES.md session 14), where a model missing a pair INSERT needs never completes ...
         assert rot_i >= 0 and t_rot[e] > 0, (e, rot_i, t_rot[e])
-        assert abs(rot_i + t_ins[e] + 1 - t_rot[e]) <= 3, (e, rot_i + t_ins[e] + 1, t_rot[e])
+        assert abs(rot_i + t_ins[e] + 1 - t_rot[e]) <= 8, (e, rot_i + t_ins[e] + 1, t_rot[e])
         # ... with the wrench inserted where the full model inserts it and the nut not yet
         # turned on either ...
         a, b = q_full[t_rot[e], e], q_i[rot_i, e]
         assert np.abs(a[w:w + 3] - b[w:w + 3]).max() < 2e-3, (e, np.abs(a[w:w + 3] - b[w:w + 3]).max())
         assert abs(a[n] - b[n]) < 1e-2, (e, a[n], b[n])
         # ... and ROTATE starts turning the nut alike: as far over the first 10 steps after each
-        # switch (0.051 vs 0.052 and 0.087 vs 0.080 rad measured). Later the float32 runs part:
+        # switch (0.051 vs 0.052 and 0.087 vs 0.080 rad on one CPU, 0.102 vs 0.110 and 0.043 vs
+        # 0.054 on another). Later the float32 runs part:
         # on one of these episodes the phase model's turn stalls at 0.13 rad while the full
         # model's completes (NOTES.md, session 13), so per-phase *success* parity is a
         # many-episode measurement (tools/gpu_session.sh phase-parity), not a two-episode test.

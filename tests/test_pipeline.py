@@ -65,8 +65,9 @@ def test_train_base(run_dir):
     assert top["frames"] > 0 and set(top["policies"]) == {"phase_1", "phase_2", "phase_3", "e2e"}
 
 
-def test_train_residual(run_dir):
-    # All three phases in one program, as `frx reproduce` trains them.
+def test_train_residual(run_dir, residual_program):
+    # All three phases in one program, as `frx reproduce` trains them: the smoke preset's
+    # program_groups=3 program, which every residual run of the suite shares (conftest).
     _frx("train-residual", "--phase", "1,2,3", "reward=constant", f"run_dir={run_dir}")
     for phase in (1, 2, 3):
         out = run_dir / "residual" / "constant" / f"phase_{phase}"
@@ -74,8 +75,8 @@ def test_train_residual(run_dir):
         assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
         assert (out / "params").is_dir() and (out / "manifest.json").exists()
         assert json.loads((out / "metrics.json").read_text())["trained_with_phases"] == [1, 2, 3]
-    # --force trains again from iteration 0 (not a resume of the finished ckpts). Same three
-    # phases, so the same compiled program; a phase trained alone is backward's (G=1) program.
+    # --force trains again from iteration 0 (not a resume of the finished ckpts), in the same
+    # compiled program (a phase trained alone, as backward trains them, is padded into it).
     before = {k: (run_dir / "residual" / "constant" / f"phase_{k}" / "ckpt").stat().st_mtime_ns
               for k in (1, 2, 3)}
     _frx("train-residual", "--phase", "1,2,3", "reward=constant", f"run_dir={run_dir}", "--force")

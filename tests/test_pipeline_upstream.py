@@ -33,7 +33,9 @@ RESIDUAL_ARGS = ["train-residual", "--phase", "2", "reward=constant", "residual.
                  "residual.checkpoint_every=1"]
 
 
-BASE_ARGS = ["train-base", "base.steps=12", "base.chunk=2", "base.checkpoint_every=1"]
+# The smoke preset's train-base (12 steps in chunks of 2: the smoke run's compiled program), a
+# checkpoint after every chunk.
+BASE_ARGS = ["train-base", "base.checkpoint_every=1"]
 
 
 def _chunks_done(ckpt):

@@ -22,7 +22,8 @@ bench:
 coupling:
   per_point: 2
 base:
-  steps: 2
+  steps: 12            # 6 compiled chunks of 2: the crash test kills train-base between them, in
+  chunk: 2             # the very program the smoke run compiled (steps enter the lr schedule)
   batch: 2
   hidden: 32
   depth: 1
@@ -33,7 +34,7 @@ residual:
   iters: 1
   lstm: [8, 8]
   mlp: [16]
-  grouped: false        # reproduce: one PPO program for all residuals (the CPU compiles it once)
+  program_groups: 3     # lone and grouped residual runs share one PPO program (one CPU compile)
 ppo:
   num_envs: 2
   rollout_len: 3

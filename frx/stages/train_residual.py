@@ -48,14 +48,20 @@ class PhaseRun(NamedTuple):
 
 def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, warmup_iters: int,
         iters: int, alpha: float, seed: int, net_sizes: dict, bank_size: int, shaping=None,
-        checkpoint_every: int = 10, contacts: str = "full") -> list[dict]:
+        checkpoint_every: int = 10, contacts: str = "full", program_groups: int = 0) -> list[dict]:
     """Train the residuals of `runs` together: one PPO program over len(runs) groups whose
     envs the simulator steps as one batch (ppo.make_update's `groups`). Each run computes what
     it would alone (same keys, own optimiser and losses) and keeps its own curve, checkpoints,
     params and metrics in its `out_dir`, so a run resumes alone or in any group. Runs whose
     checkpoints stand at different iterations train in separate groups, one after another.
     `contacts`: "phase" steps each run's physics on its phase model (only the contact pairs
-    that phase can touch; `WrenchTask.for_phase`), "full" on the full model."""
+    that phase can touch; `WrenchTask.for_phase`), "full" on the full model.
+    `program_groups` > 0: the program always has that many groups (more runs train in turns of
+    that many; fewer are padded with copies of the first run, whose results are dropped)."""
+    if program_groups and len(runs) > program_groups:
+        return [m for i in range(0, len(runs), program_groups)
+                for m in run(task, runs[i:i + program_groups], flow, ppo_cfg, warmup_iters, iters, alpha,
+                             seed, net_sizes, bank_size, shaping, checkpoint_every, contacts, program_groups)]
     for r in runs:
         r.out_dir.mkdir(parents=True, exist_ok=True)
     fps = [_fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, r.phase,
@@ -68,25 +74,27 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
             part = [i for i, (_, done, _) in enumerate(resumed) if done == d]
             for i, m in zip(part, run(task, [runs[i] for i in part], flow, ppo_cfg, warmup_iters, iters,
                                       alpha, seed, net_sizes, bank_size, shaping, checkpoint_every,
-                                      contacts),
+                                      contacts, program_groups),
                             strict=True):
                 out[i] = m
         return [out[i] for i in range(len(runs))]
     done = at[0]
-    G = len(runs)
+    G = len(runs)  # the runs' groups come first; the program's others (P - G) are padding
+    padded = runs + [runs[0]] * max(0, program_groups - G)
+    P = len(padded)
     names = ", ".join(str(r.phase + 1) for r in runs)
-    policy, ctx = group_context(task, runs, flow, bank_size, seed, shaping)
+    policy, ctx = group_context(task, padded, flow, bank_size, seed, shaping)
     net = residual_net(**net_sizes)
-    phase_tasks = tuple(task.for_phase(r.phase) for r in runs) if contacts == "phase" else None
-    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, G, phase_tasks)
-    ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * G), env, net, ppo_cfg, ctx, groups=G)
+    phase_tasks = tuple(task.for_phase(r.phase) for r in padded) if contacts == "phase" else None
+    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, P, phase_tasks)
+    ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * P), env, net, ppo_cfg, ctx, groups=P)
     opt = jax.vmap(tx.init)(ts.params)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
     rows = [list(rr) for rr, _, _ in resumed]
     prior_s = max(p for _, _, p in resumed)
     if done:
         ts, opt = stack_contexts([checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
-                          for g, r in enumerate(runs)])
+                          for g, r in enumerate(padded)])
         print(f"train-residual phase {names}: resuming at iteration {done} of {len(schedule)}")
     ts, opt = place(ts, opt, ppo_cfg.num_envs)
     t0 = time.time() - prior_s
@@ -129,7 +137,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
             for name in ("mean_return", "episodes", "v_loss", "approx_kl", "nan_resets"):
                 if name in mg:
                     tbs[g].add_scalar(f"{stage}/{name}", mg[name], k)
-        bar.set_postfix(stage=stage, success="/".join(f"{v:.3f}" for v in m["mean_return"]),
+        bar.set_postfix(stage=stage, success="/".join(f"{v:.3f}" for v in m["mean_return"][:G]),
                         nan=int(sum(nan_total)))
         if (k + 1) % checkpoint_every == 0 or k + 1 == len(schedule):
             for g, r in enumerate(runs):
@@ -238,7 +246,7 @@ def stage(jobs: list) -> list[dict]:
     ms = run(jobs[0].task, runs, build.flow_config(cfg), build.ppo_config(cfg), int(r.warmup_iters),
              int(r.iters), float(r.alpha), int(cfg.seed), build.net_sizes(cfg), int(r.bank_size),
              shaping=fit_predictor.shaping(net_p), checkpoint_every=int(r.checkpoint_every),
-             contacts=str(cfg.contacts))
+             contacts=str(cfg.contacts), program_groups=int(r.program_groups))
     for job, m in zip(jobs, ms, strict=True):
         print(f"train-residual phase {job.k} -> {job.out}: {m['samples']} samples, "
               f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
