@@ -10,22 +10,23 @@ import sys
 import textwrap
 
 CHILD = textwrap.dedent('''
-    import functools, json, sys, time
+    import json, sys, time
     t0 = time.time()
     import jax, jax.numpy as jp, numpy as np
     jax.config.update("jax_compilation_cache_dir", sys.argv[1])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     sys.path.insert(0, sys.argv[2])
     from frx import parallel
     from frx.rl import ppo
-    from frx.rl.networks import ActorCritic, MLPTorso
-    from test_ppo import _reach_env
+    from test_ppo import SMALL, _reach_env, _small_net
 
     assert jax.device_count() == 4, jax.devices()
     out = {}
-    cfg = ppo.PPOConfig(num_envs=8, rollout_len=8, epochs=2, minibatches=2, lr=1e-3)
+    # test_ppo's problem and program: the one-device reference is read from the compilation cache
+    # (the device-count flag is not part of its key).
+    cfg = SMALL
     env = _reach_env(cfg.num_envs)
-    net = ActorCritic(2, torso=functools.partial(MLPTorso, (32,)), lstm_sizes=(32,), mlp_sizes=(32,))
+    net = _small_net()
     update, tx = ppo.make_update(env, net, cfg)
     ts0 = ppo.init(jax.random.PRNGKey(0), env, net, cfg)
     opt0 = tx.init(ts0.params)

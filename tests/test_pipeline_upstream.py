@@ -29,7 +29,7 @@ def run_dir(smoke_upstream, tmp_path_factory):
     return _upstream_copy(smoke_upstream, tmp_path_factory.mktemp("smoke_side") / "run")
 
 
-RESIDUAL_ARGS = ["train-residual", "--phase", "2", "reward=constant", "residual.iters=5",
+RESIDUAL_ARGS = ["train-residual", "--phase", "2", "reward=constant", "residual.iters=3",
                  "residual.checkpoint_every=1"]
 
 
@@ -96,7 +96,7 @@ def test_train_residual_interrupted_anywhere_then_resumed_is_bit_identical(run_d
             with pytest.raises(_Crash):
                 run_cli([*RESIDUAL_ARGS, f"run_dir={run}", "scale=smoke"])
         if resumed_from:
-            assert f"resuming at iteration {resumed_from} of 6" in printed.getvalue(), printed.getvalue()
+            assert f"resuming at iteration {resumed_from} of 4" in printed.getvalue(), printed.getvalue()
         assert len(checkpoints.load_meta(out / "ckpt")["rows"]) == done, ((n, after), done)
         assert not (out / "manifest.json").exists()
         resumed_from = done

@@ -87,8 +87,10 @@ def _small_net():
                        mlp_sizes=(64, 64), init_log_std=-0.7)
 
 
-# The warm-up and grouped tests' ungrouped update is one program (same env, net and config).
-SMALL = ppo.PPOConfig(num_envs=8, rollout_len=8, epochs=2, minibatches=2, lr=1e-3)
+# One config for every test here and test_parallel's child: the ungrouped update is one compiled
+# program (same env, net and config) for the warm-up, learning, grouped and sharded tests.
+SMALL = ppo.PPOConfig(num_envs=64, rollout_len=32, epochs=4, minibatches=4, lr=1e-3, gamma=0.9,
+                      lam=0.9, ent_coef=0.0)
 
 
 def test_critic_only_warmup_freezes_actor_and_trains_critic():
@@ -112,8 +114,7 @@ def test_critic_only_warmup_freezes_actor_and_trains_critic():
 
 def test_ppo_learns_point_reaching():
     """Stated target: mean episode return >= -4.5 within 60 updates (zero policy: about -9)."""
-    cfg = ppo.PPOConfig(num_envs=64, rollout_len=32, epochs=4, minibatches=4, lr=1e-3, gamma=0.9,
-                        lam=0.9, ent_coef=0.0)
+    cfg = SMALL
     env, net = _reach_env(cfg.num_envs), _small_net()
     ts = ppo.init(jax.random.PRNGKey(0), env, net, cfg)
     update, tx = ppo.make_update(env, net, cfg)

@@ -58,8 +58,11 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     if top_up is not None and successes < keep:
         from_expert = keep - successes
         rows = {k: jp.asarray(v) for k, v in top_up.items()}
-        st = sampler(task, from_expert)(rows, jp.asarray(phase + 1),
-                                        jax.random.PRNGKey(SEED_OFFSET + seed))
+        # In draws of `batch` (the program the rollouts' starts already compiled), not one of
+        # the shortfall's own size.
+        draws = [sampler(task, batch)(rows, jp.asarray(phase + 1), jax.random.PRNGKey(SEED_OFFSET + seed + j))
+                 for j in range(-(-from_expert // batch))]
+        st = jax.tree.map(lambda *x: jp.concatenate(x)[:from_expert], *draws)
         imgs = images(st)
         states.append(state_io.to_arrays(st))
         third.append(np.asarray(imgs["third"]))

@@ -117,8 +117,20 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
 
 @functools.cache
 def sampler(task: WrenchTask, n: int):
-    """jit(bank, phase, key) -> n fresh episodes of `phase` drawn from `bank` (phase is traced)."""
-    return jax.jit(lambda bank, phase, key: sample_starts(task, bank, phase, key, n))
+    """(bank, phase, key) -> n fresh episodes of `phase` drawn from `bank` (phase is traced).
+    Banks are padded to a power of two rows (at least 64) and drawn from their real rows only:
+    the same draws as from the bank itself, one compiled program for the banks of every stage
+    (start, held-out, terminal and top-up banks all differ in size)."""
+    draw = jax.jit(lambda bank, rows, phase, key: sample_starts(task, bank, phase, key, n, rows))
+
+    def sample(bank: dict, phase, key):
+        rows = int(bank["variant"].shape[0])
+        size = max(64, 1 << (rows - 1).bit_length())
+        padded = {k: np.concatenate([np.asarray(v), np.zeros((size - rows,) + v.shape[1:], v.dtype)])
+                  for k, v in bank.items()}
+        return draw(padded, jp.asarray(rows, jp.int32), phase, key)
+
+    return sample
 
 
 @functools.cache
