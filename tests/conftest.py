@@ -67,22 +67,13 @@ def smoke_upstream(tmp_path_factory):
     return build_upstream(base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base)
 
 
-@pytest.fixture(scope="session")
-def residual_program(smoke_upstream):
-    """The train-residual programs compiled (tests/smoke_run.py), once for all workers."""
-    from smoke_run import residual_program as compile_once
-
-    compile_once(smoke_upstream.parent)
-
-
 # Under `pytest -n 2 --dist loadfile --no-loadscope-reorder` (the Makefile's test command) whole
 # files go to the workers in this order, each worker taking the next file when it has at most 2
 # tests left. The smoke chain goes first, to one worker (the suite's longest: its tests share one
 # run directory and run in order in one process; its first test builds the shared demos and
-# bases, its train-residual test compiles the residual programs every residual run shares). The
-# other worker meanwhile runs files that need no demos (PPO, predictor), then test_dynamics (on
-# the demos), then the second pipeline file (its residual runs read the chain's programs from
-# the cache), then the rest.
+# bases, its train-residual test compiles the residual programs every residual run of the suite
+# uses: all of them are in that file). The other worker meanwhile runs files that need no demos
+# (PPO, predictor), then test_dynamics (on the demos), then the upstream file, then the rest.
 _ORDER = ("test_pipeline.py", "test_ppo.py", "test_foresight.py", "test_dynamics.py",
           "test_pipeline_upstream.py")
 

@@ -57,20 +57,6 @@ def build_upstream(root: Path) -> Path:
     return _once(root, "upstream", make)
 
 
-def residual_program(root: Path) -> None:
-    """The train-residual programs (reset + PPO update of the smoke preset's 3 groups, ~3 min
-    of compile here), compiled once per test session into the persistent compilation cache by
-    whichever worker asks first, on a scratch copy of the upstream; the other waits, then reads
-    them from the cache. Every residual run of the suite uses them (the chain's train-residual
-    and backward, the crash and NaN tests on the other worker: a lone phase is padded into the
-    3 groups), and both workers would otherwise compile them at once."""
-    def make(run):
-        upstream_copy(root / "upstream", run)
-        frx("train-residual", "--phase", "2", "reward=constant", "residual.iters=1", f"run_dir={run}")
-
-    _once(root, "residual_program", make)
-
-
 def upstream_copy(run_dir: Path, dest: Path, names=UPSTREAM) -> Path:
     """A run directory holding only the demos and bases (or `names`) of a smoke run."""
     dest.mkdir()

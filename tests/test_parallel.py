@@ -10,7 +10,7 @@ import sys
 import textwrap
 
 CHILD = textwrap.dedent('''
-    import json, sys, time
+    import functools, json, sys, time
     t0 = time.time()
     import jax, jax.numpy as jp, numpy as np
     jax.config.update("jax_compilation_cache_dir", sys.argv[1])
@@ -18,15 +18,16 @@ CHILD = textwrap.dedent('''
     sys.path.insert(0, sys.argv[2])
     from frx import parallel
     from frx.rl import ppo
-    from test_ppo import SMALL, _reach_env, _small_net
+    from frx.rl.networks import ActorCritic, MLPTorso
+    from test_ppo import _reach_env
 
     assert jax.device_count() == 4, jax.devices()
     out = {}
-    # test_ppo's problem and program: the one-device reference is read from the compilation cache
-    # (the device-count flag is not part of its key).
-    cfg = SMALL
+    # test_ppo's problem on a smaller net and batch than its tests use: three layouts compile
+    # here (test_ppo's own config was measured to cost ~20 s more in this child than it saves).
+    cfg = ppo.PPOConfig(num_envs=8, rollout_len=8, epochs=2, minibatches=2, lr=1e-3)
     env = _reach_env(cfg.num_envs)
-    net = _small_net()
+    net = ActorCritic(2, torso=functools.partial(MLPTorso, (32,)), lstm_sizes=(32,), mlp_sizes=(32,))
     update, tx = ppo.make_update(env, net, cfg)
     ts0 = ppo.init(jax.random.PRNGKey(0), env, net, cfg)
     opt0 = tx.init(ts0.params)

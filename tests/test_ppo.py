@@ -87,8 +87,8 @@ def _small_net():
                        mlp_sizes=(64, 64), init_log_std=-0.7)
 
 
-# One config for every test here and test_parallel's child: the ungrouped update is one compiled
-# program (same env, net and config) for the warm-up, learning, grouped and sharded tests.
+# One config for every test here: the ungrouped update is one compiled program (same env, net
+# and config) for the warm-up, learning and grouped tests.
 SMALL = ppo.PPOConfig(num_envs=64, rollout_len=32, epochs=4, minibatches=4, lr=1e-3, gamma=0.9,
                       lam=0.9, ent_coef=0.0)
 
