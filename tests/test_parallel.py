@@ -41,7 +41,10 @@ CHILD = textwrap.dedent('''
     for n in (2, 4):
         devs = jax.devices()[:n]
         ts, m = run(ppo.shard(ts0, cfg.num_envs, devs), parallel.replicate(opt0, devs))
-        assert len(ts.obs.sharding.device_set) == n  # the envs really were split
+        # The envs really were split: each device holds its num_envs / n of them (a replicated
+        # batch also spans n devices, so the device count alone would not tell).
+        assert len(ts.obs.sharding.device_set) == n, ts.obs.sharding
+        assert {sh.data.shape[0] for sh in ts.obs.addressable_shards} == {cfg.num_envs // n}, ts.obs.sharding
         err = lambda a, b: max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
                                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
         out[f"ppo_{n}"] = {"params": err(ts.params, ref.params), "env": err(ts.env_state, ref.env_state),
