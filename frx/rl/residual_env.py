@@ -80,13 +80,13 @@ def fixed_size_bank(bank: dict[str, np.ndarray], size: int, seed: int) -> dict[s
 
 
 def sample_starts(task: WrenchTask, bank: dict, phase: jax.Array, key: jax.Array, n: int,
-                  rows: jax.Array | None = None) -> EnvState:
-    """n episode starts drawn from a bank, as fresh episodes of `phase` only (jit-able). `rows`
-    (traced): draw from the bank's first `rows` rows only (a bank padded to a fixed size)."""
+                  n_rows: jax.Array | None = None) -> EnvState:
+    """n episode starts drawn from a bank, as fresh episodes of `phase` only (jit-able). `n_rows`
+    (traced): draw from the bank's first `n_rows` rows only (a bank padded to a fixed size)."""
     k_idx, k_tmpl = jax.random.split(key)
     keys = jax.random.split(k_tmpl, n)
     template = jax.vmap(task.reset)(keys)
-    idx = jax.random.randint(k_idx, (n,), 0, bank["variant"].shape[0] if rows is None else rows)
+    idx = jax.random.randint(k_idx, (n,), 0, bank["variant"].shape[0] if n_rows is None else n_rows)
     rows = jax.tree.map(lambda x: x[idx], bank)
     s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, template)
     # A damaged bank row (NaN state) never reaches a policy: that env starts as the fresh reset

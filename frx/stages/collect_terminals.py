@@ -19,7 +19,7 @@ from tqdm import tqdm
 from frx import parallel
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
-from frx.stages.evaluate import renderer, sampler
+from frx.stages.evaluate import padded_bank, renderer, sampler
 
 SEED_OFFSET = 2_000_029  # start/rollout keys of this stage, apart from training and evaluation
 
@@ -33,7 +33,7 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     out_dir.mkdir(parents=True, exist_ok=True)
     sample = lambda b, k: sampler(task, batch)(b, jp.asarray(phase), k)  # noqa: E731
     images = renderer(task)
-    bank = {k: jp.asarray(v) for k, v in bank.items()}
+    bank = padded_bank(bank)
     states, third, wrist = [], [], []
     attempts = successes = nan_resets = 0
     t0 = time.time()
@@ -57,7 +57,7 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     from_expert = 0
     if top_up is not None and successes < keep:
         from_expert = keep - successes
-        rows = {k: jp.asarray(v) for k, v in top_up.items()}
+        rows = padded_bank(top_up)
         # In draws of `batch` (the program the rollouts' starts already compiled), not one of
         # the shortfall's own size.
         draws = [sampler(task, batch)(rows, jp.asarray(phase + 1), jax.random.PRNGKey(SEED_OFFSET + seed + j))

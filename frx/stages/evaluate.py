@@ -115,22 +115,22 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
     return rollout
 
 
+def padded_bank(bank: dict) -> tuple[dict, jax.Array]:
+    """A start bank as `sampler` takes it, made once per bank: on the device, padded with zero
+    rows to a power of two (at least 64), and its real row count, the only rows drawn."""
+    rows = int(np.shape(bank["variant"])[0])
+    size = max(64, 1 << (rows - 1).bit_length())
+    pad = lambda v: np.concatenate([v, np.zeros((size - rows,) + v.shape[1:], v.dtype)])  # noqa: E731
+    return {k: jp.asarray(pad(np.asarray(v))) for k, v in bank.items()}, jp.asarray(rows, jp.int32)
+
+
 @functools.cache
 def sampler(task: WrenchTask, n: int):
-    """(bank, phase, key) -> n fresh episodes of `phase` drawn from `bank` (phase is traced).
-    Banks are padded to a power of two rows (at least 64) and drawn from their real rows only:
-    the same draws as from the bank itself, one compiled program for the banks of every stage
-    (start, held-out, terminal and top-up banks all differ in size)."""
+    """jit(padded_bank(bank), phase, key) -> n fresh episodes of `phase` drawn from the bank
+    (phase is traced). The same draws as from the bank itself, and one compiled program for the
+    banks of every stage (start, held-out, terminal and top-up banks all differ in size)."""
     draw = jax.jit(lambda bank, rows, phase, key: sample_starts(task, bank, phase, key, n, rows))
-
-    def sample(bank: dict, phase, key):
-        rows = int(bank["variant"].shape[0])
-        size = max(64, 1 << (rows - 1).bit_length())
-        padded = {k: np.concatenate([np.asarray(v), np.zeros((size - rows,) + v.shape[1:], v.dtype)])
-                  for k, v in bank.items()}
-        return draw(padded, jp.asarray(rows, jp.int32), phase, key)
-
-    return sample
+    return lambda padded, phase, key: draw(*padded, phase, key)
 
 
 @functools.cache
@@ -144,12 +144,13 @@ def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int,
     """E x S start states, seed-major: seed s's episodes come from its own evaluation key.
     GRASP starts from reset (evaluation-only keys) unless `banks` has a GRASP bank."""
     parts = []
+    from_reset = first == GRASP and GRASP not in banks  # from reset, with evaluation-only keys
+    bank = None if from_reset else padded_bank(banks[first])  # else the expert's boundary states
     for s in range(seeds):
         k_start = jax.random.PRNGKey(key_offset + s)
-        if first == GRASP and GRASP not in banks:  # from reset, with evaluation-only keys
+        if from_reset:
             parts.append(task.batched.reset(jax.random.split(k_start, episodes)))
-        else:  # oracle init: the expert's own states at the boundary
-            bank = {k: jp.asarray(v) for k, v in banks[first].items()}
+        else:
             parts.append(sampler(task, episodes)(bank, jp.asarray(first), k_start))
     st = jax.tree.map(lambda *x: jp.concatenate(x), *parts)
     return st.replace(final_phase=jp.full((episodes * seeds,), last, jp.int32))

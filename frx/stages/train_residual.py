@@ -93,8 +93,9 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     rows = [list(rr) for rr, _, _ in resumed]
     prior_s = max(p for _, _, p in resumed)
     if done:
-        ts, opt = stack_contexts([checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
-                          for g, r in enumerate(padded)])
+        states = [checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
+                  for g, r in enumerate(runs)]
+        ts, opt = stack_contexts(states + states[:1] * (P - G))  # the padding resumes as run 0
         print(f"train-residual phase {names}: resuming at iteration {done} of {len(schedule)}")
     ts, opt = place(ts, opt, ppo_cfg.num_envs)
     t0 = time.time() - prior_s
