@@ -73,7 +73,7 @@ def test_train_base(run_dir):
     assert top["frames"] > 0 and set(top["policies"]) == {"phase_1", "phase_2", "phase_3", "e2e"}
 
 
-def test_train_residual(run_dir):
+def test_train_residual(run_dir, tmp_path):
     # All three phases in one program, as `frx reproduce` trains them: the smoke preset's
     # program_groups=3 program, which every residual run of the suite shares (conftest).
     _frx("train-residual", "--phase", "1,2,3", "reward=constant", f"run_dir={run_dir}")
@@ -83,17 +83,39 @@ def test_train_residual(run_dir):
         assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
         assert (out / "params").is_dir() and (out / "manifest.json").exists()
         assert json.loads((out / "metrics.json").read_text())["trained_with_phases"] == [1, 2, 3]
+    first = {k: _params(run_dir, k) for k in (1, 2, 3)}
     # --force trains again from iteration 0 (not a resume of the finished ckpts), in the same
-    # compiled program (a phase trained alone, as backward trains them, is padded into it).
+    # compiled program, here with the phases in another order (a phase trained alone, as
+    # backward trains them, is padded into it).
     before = {k: (run_dir / "residual" / "constant" / f"phase_{k}" / "ckpt").stat().st_mtime_ns
               for k in (1, 2, 3)}
-    _frx("train-residual", "--phase", "1,2,3", "reward=constant", f"run_dir={run_dir}", "--force")
+    _frx("train-residual", "--phase", "3,1,2", "reward=constant", f"run_dir={run_dir}", "--force")
     for phase in (1, 2, 3):
         out = run_dir / "residual" / "constant" / f"phase_{phase}"
         m = json.loads((out / "metrics.json").read_text())
-        assert m["resumed_at_iteration"] is None and m["trained_with_phases"] == [1, 2, 3]
+        assert m["resumed_at_iteration"] is None and m["trained_with_phases"] == [3, 1, 2]
         assert len((out / "curve.csv").read_text().splitlines()) == 1 + 2
         assert (out / "ckpt").stat().st_mtime_ns != before[phase]
+    # Each phase's residual is its own, wherever it sat in the group: the same params from
+    # either order and (phase 2) trained alone, and far from the other phases' (every
+    # misrouting of contexts or results between the groups moves one phase onto another's).
+    lone = upstream_copy(run_dir, tmp_path / "lone")
+    _frx("train-residual", "--phase", "2", "reward=constant", f"run_dir={lone}")
+    again = {k: _params(run_dir, k) for k in (1, 2, 3)}
+    for k in (1, 2, 3):
+        assert gap(first[k], again[k]) < 1e-5, k
+        for j in {1, 2, 3} - {k}:
+            assert gap(first[k], first[j]) > 1e-4, (k, j)
+    assert gap(first[2], _params(lone, 2)) < 1e-5
+
+
+def _params(run_dir: Path, phase: int) -> list[np.ndarray]:
+    out = run_dir / "residual" / "constant" / f"phase_{phase}"
+    return [np.asarray(x) for _, x in _leaves(out / "params")]
+
+
+def gap(a: list[np.ndarray], b: list[np.ndarray]) -> float:
+    return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
 
 
 def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir):
