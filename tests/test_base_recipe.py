@@ -119,6 +119,27 @@ def test_normalisation_statistics_come_from_the_data():
     np.testing.assert_array_equal(np.asarray(saved[0]["norm"]["action_std"]), np.ones(7))
 
 
+def test_demo_frames_render_in_chunks_that_fit_the_device(task):
+    """A render call's temporaries are what render_chunk budgets for (XLA's own count, on this
+    backend's cast), and the chunk keeps them to a quarter of the device's memory: the fixed
+    4,096 frames of before asked a 24 GB CPU for 48.7 GB at 64 x 64."""
+    h, w = task.camera_config.height, task.camera_config.width
+    s = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), 8))
+    arrays = {"qpos": s.data.qpos[None], "gripper": s.gripper[None], "variant": s.variant,
+              "bolt_pos": s.bolt_pos, "mocap_pos": s.data.mocap_pos, "mocap_quat": s.data.mocap_quat}
+    idx = jp.arange(8, dtype=jp.int32)
+    temp = jax.jit(tb.render_batch, static_argnums=0).lower(task, s, arrays, idx * 0, idx).compile(
+    ).memory_analysis().temp_size_in_bytes
+    budget = tb.RENDER_BYTES_PER_PIXEL * 2 * h * w * 8
+    assert 0.5 * budget < temp <= 1.1 * budget, (temp, budget)
+    gib = 2 ** 30
+    assert tb.render_chunk(64, 64, 24 * gib) == 512  # 6.1 GB of temporaries on this CI's 24 GB
+    assert tb.render_chunk(64, 64, 60 * gib) == 1024  # an H100's JAX allocator limit
+    assert tb.render_chunk(16, 16, 24 * gib) == 4096 and tb.render_chunk(64, 64, gib // 10) == 64
+    for memory in (4 * gib, 24 * gib, 140 * gib):
+        assert tb.render_chunk(64, 64, memory) * tb.RENDER_BYTES_PER_PIXEL * 2 * 64 * 64 <= memory / 4
+
+
 def test_a_killed_training_resumes_from_its_checkpoint(tmp_path):
     """A run stopped after its checkpoint and started again ends where an uninterrupted run
     ends: same weights (exactly: the same program from the same state)."""

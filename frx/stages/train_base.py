@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
 import shutil
 import time
 import zlib
@@ -106,11 +107,35 @@ def render_batch(task: WrenchTask, template: EnvState, arrays: dict, t: jax.Arra
     return jax.vmap(one)(template, t, ep)
 
 
+# The ray-cast renderer's temporaries per rendered frame pair and pixel (XLA:CPU, measured with
+# `memory_analysis()`: 11.88 MB a pair at 64 x 64, linear in the frames and the pixels).
+RENDER_BYTES_PER_PIXEL = 1_450
+
+
+def device_memory() -> int:
+    """Bytes the first device may allocate (a GPU's allocator limit; on the CPU, the RAM)."""
+    stats = jax.devices()[0].memory_stats() or {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def render_chunk(height: int, width: int, memory: int, most: int = 4096, least: int = 64) -> int:
+    """Frames per compiled render call: the largest power of two whose temporaries take at most
+    a quarter of `memory` (4,096 at 64 x 64 wanted 48.7 GB, more than a 24 GB CPU has), in
+    [least, most]."""
+    fit = memory // 4 // (RENDER_BYTES_PER_PIXEL * 2 * height * width)
+    return int(np.clip(2 ** int(np.log2(max(fit, 1))), least, most))
+
+
 def prerender(task: WrenchTask, arrays: dict, t_idx: np.ndarray, ep_idx: np.ndarray,
-              chunk: int = 4096) -> dict:
+              chunk: int | None = None) -> dict:
     """Every listed demo frame rendered once: {third, wrist: [N, H, W, 3] uint8, proprio [N, 8]}
-    on the device. One compiled program (fixed chunk, the last one padded)."""
+    on the device. One compiled program (fixed chunk, the last one padded; by default as many
+    frames as `render_chunk` lets the device hold)."""
     n = len(t_idx)
+    if chunk is None:
+        chunk = render_chunk(task.camera_config.height, task.camera_config.width, device_memory())
     chunk = max(1, min(chunk, n))
     template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), chunk))
     render = jax.jit(render_batch, static_argnums=0)
