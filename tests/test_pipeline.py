@@ -103,10 +103,10 @@ def test_train_residual(run_dir, tmp_path):
     _frx("train-residual", "--phase", "2", "reward=constant", f"run_dir={lone}")
     again = {k: _params(run_dir, k) for k in (1, 2, 3)}
     for k in (1, 2, 3):
-        assert gap(first[k], again[k]) < 1e-5, k
+        assert _gap(first[k], again[k]) < 1e-5, k
         for j in {1, 2, 3} - {k}:
-            assert gap(first[k], first[j]) > 1e-4, (k, j)
-    assert gap(first[2], _params(lone, 2)) < 1e-5
+            assert _gap(first[k], first[j]) > 1e-4, (k, j)
+    assert _gap(first[2], _params(lone, 2)) < 1e-5
 
 
 def _params(run_dir: Path, phase: int) -> list[np.ndarray]:
@@ -114,7 +114,7 @@ def _params(run_dir: Path, phase: int) -> list[np.ndarray]:
     return [np.asarray(x) for _, x in _leaves(out / "params")]
 
 
-def gap(a: list[np.ndarray], b: list[np.ndarray]) -> float:
+def _gap(a: list[np.ndarray], b: list[np.ndarray]) -> float:
     return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
 
 

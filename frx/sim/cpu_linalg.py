@@ -45,7 +45,7 @@ def install() -> bool:
     def triangular_solve(ctx, a, b, **kw):
         a_aval, b_aval = ctx.avals_in
         m, n = (int(d) for d in b_aval.shape[-2:])
-        k = max(m, n)  # a is k x k; k * k * (the other side) bounds jaxlib's two-factor cost
+        k = max(m, n)  # a is m x m or n x n: k * m * n bounds jaxlib's cost on either side
         fans_out = _batch(b_aval) * k * m * n * _MARGIN >= _FAN_OUT_COST
         return (hlo_trsm if fans_out else lapack_trsm)(ctx, a, b, **kw)
 
