@@ -55,10 +55,14 @@ def episode(seed: int, depth: float, run_out: bool) -> tuple[str, int]:
     m, d = task.to_mujoco(s)
     if os.environ.get("FRX_SOLVER"):  # e.g. FRX_SOLVER=4,4: solver / line-search iterations
         m.opt.iterations, m.opt.ls_iterations = map(int, os.environ["FRX_SOLVER"].split(","))
+    substeps = task.config.substeps
+    if os.environ.get("FRX_SUBSTEPS"):  # e.g. FRX_SUBSTEPS=5: the same 50 ms control step in 5 physics steps
+        substeps = int(os.environ["FRX_SUBSTEPS"])
+        m.opt.timestep = m.opt.timestep * task.config.substeps / substeps
     for _ in range(sum(task.config.horizons)):
         s, ctrl = pre(s, d.qpos, d.qvel, d.xpos, d.xquat, depth)
         d.ctrl[:] = np.asarray(ctrl)
-        for _ in range(task.config.substeps):
+        for _ in range(substeps):
             mujoco.mj_step(m, d)
         if not np.isfinite(d.qvel).all() or np.abs(d.qvel).max() > task.config.max_qvel:
             return "D", int(s.variant)  # diverged
