@@ -24,9 +24,10 @@ mkdir -p "$OUT" "$DEV" "$RUN" "$DEV/res"
 # run dir less the demo dataset, PPO checkpoints, kept eval terminals and the bases' raw (non-EMA)
 # weights, with the .done marks) as
 # state.tar.gz.part-a, -b, ... Those parts carried back in .device/seed/ seed a fresh machine's
-# run dir, so the finished stages (demos' start banks, bases, residual params) need not run again.
+# run dir, so the finished stages (demos' start banks, bases, residual params) need not run again;
+# the XLA cache entries that fit CACHE_BUDGET come with them (see pack).
 if ls "$DEV"/seed/state.tar.gz.part-* > /dev/null 2>&1 && [ ! -f "$RUN/.done-demos" ]; then
-  cat "$DEV"/seed/state.tar.gz.part-* | tar -xzf - -C "$DEV" && echo "== seeded run dir from .device/seed"
+  cat "$DEV"/seed/state.tar.gz.part-* | tar -xzf - -C "$DEV" && echo "== seeded run dir from .device/seed ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
 fi
 if [ ! -f "$DEV/site/.ok" ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$DEV/site" \
@@ -44,7 +45,19 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -)
   # $OUT files come back only up to 16 MiB each (8 files): the state goes in 15 MB parts.
   rm -f "$OUT"/state.tar.gz.part-*
-  (cd "$DEV" && tar -czf - --exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw run \
+  local ex=(--exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw)
+  # The XLA cache rides along, newest entries first (the programs of the stage a cut call left
+  # unfinished), as far as CACHE_BUDGET allows: the seed is carried back beside the 38 MB
+  # wheelhouse, and a carry is 64 MiB in all. A fresh machine then skips those compiles.
+  local state_b; state_b=$(cd "$DEV" && tar -czf - "${ex[@]}" run | wc -c)
+  (cd "$DEV" && ls -t jaxcache 2>/dev/null | grep -- '-cache$' | while read -r f; do
+     printf '%s\t%s\n' "$(stat -c %s "jaxcache/$f")" "$f"; done) > "$DEV/res/jaxcache_entries.tsv"
+  awk -F'\t' -v left=$(( ${CACHE_BUDGET:-24000000} - state_b )) '{ if ($1 <= left) { left -= $1; print "jaxcache/" $2 } }' \
+    "$DEV/res/jaxcache_entries.tsv" > "$DEV/res/jaxcache_shipped.txt"
+  awk -F'\t' '{ n++; b += $1 } END { printf "jaxcache: %d entries, %d bytes; state %s bytes; shipped ", n, b, '"$state_b"' }' \
+    "$DEV/res/jaxcache_entries.tsv" > "$DEV/res/jaxcache.txt"
+  wc -l < "$DEV/res/jaxcache_shipped.txt" >> "$DEV/res/jaxcache.txt"
+  (cd "$DEV" && tar -czf - "${ex[@]}" run -T res/jaxcache_shipped.txt \
     | split -b 15000000 -a 1 - "$OUT/state.tar.gz.part-"); }
 step() {
   local name=$1; shift
