@@ -92,10 +92,13 @@ def phase_starts(task: WrenchTask, batch: int, last: int) -> dict[int, tuple]:
 
 
 def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1,
-                        contacts: str = "full") -> dict:
+                        contacts: str = "full", compact_share: float = 1.0) -> dict:
     """Control steps/s of the residual env with a zero residual: both cameras every step, the
     base policy re-planning its H-step chunks (flow sampling), the frozen wrist features, and
     finished episodes restarting from a bank. Untrained base params: the cost is the same.
+    The envs' chunk clocks start spread over the H steps of a chunk, as they are in training
+    once episodes have ended at different steps (about 1 env in H re-plans each step), rather
+    than all re-planning together. `compact_share`: as in make_env.
     `groups` > 1: that many phase runs of `batch` envs stepped as one batch (how
     train-residual trains several phases at once); steps/s counts all groups x batch envs.
     Group g is phase g % 3; `contacts="phase"` steps each on its phase model, as train-residual
@@ -118,7 +121,8 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
     ctx = stack_contexts([ResidualContext(params, wrist_trunk_params(params), banks[g % 3],
                                           jp.asarray(g % 3, jp.int32)) for g in range(groups)])
     phase_tasks = tuple(task.for_phase(g % 3) for g in range(groups)) if contacts == "phase" else None
-    env = make_env(task, policy, batch, alpha=0.1, groups=groups, phase_tasks=phase_tasks)
+    env = make_env(task, policy, batch, alpha=0.1, groups=groups, phase_tasks=phase_tasks,
+                   compact_share=compact_share)
     zero = jp.zeros((groups, batch, 7))
 
     @jax.jit
@@ -132,6 +136,8 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
         return state, acc
 
     state, _ = jax.jit(env.reset)(jax.random.split(key, groups), ctx)
+    clock = jax.random.randint(jax.random.PRNGKey(2), (groups, batch), 0, policy.horizon)
+    state = state._replace(chunk=state.chunk._replace(index=clock))
     t0 = time.perf_counter()
     compiled = run.lower(state, key).compile()
     compile_s = time.perf_counter() - t0
@@ -142,7 +148,7 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
     dt = time.perf_counter() - t0
     return {"batch": batch, "groups": groups, "steps": steps, "compile_s": compile_s, "seconds": dt,
             "steps_per_s": groups * batch * steps / dt, "device": str(jax.devices()[0]),
-            "contacts": contacts}
+            "contacts": contacts, "compact_share": compact_share}
 
 
 def scaling(task: WrenchTask, per_device: int, steps: int, render: bool) -> list[dict]:

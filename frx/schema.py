@@ -209,6 +209,14 @@ class Config:
     # compiled programs); full = all 26. Whatever chains phases (collect-demos, evaluate) always
     # uses all of them; collect-terminals / label-rollouts: foresight.contacts.
     contacts: str = choice("phase", ("phase", "full"), "contact pairs of train-residual's env")
+    # Per-env work only some envs need in a step (the base re-planning its chunk, with the
+    # third-person view only it reads; restarts from a bank; terminal images for the predictor)
+    # runs for this share of a batch at a time, gathered, when that many suffice, and for the
+    # whole batch otherwise (frx.compact). An execution setting: each env draws from its own key,
+    # so its rows come out the same either way (up to float rounding), and no stage's config
+    # hash covers it. 1: always the whole batch.
+    compact_share: float = num(0.25, gt=0, le=1, allowed="(0, 1]",
+                               doc="share of a batch given per-env work at a time")
     task: Task = field(default_factory=Task)
     camera: Camera = field(default_factory=Camera)
     bench: Bench = field(default_factory=Bench)

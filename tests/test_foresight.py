@@ -62,8 +62,8 @@ def test_foresight_reward_is_beta_times_p_and_zero_without_success():
     p = jp.array([0.25, 0.9, 0.8, 0.0])
     rendered = []
 
-    def render():
-        rendered.append(1)
+    def render(idx):
+        rendered.append(idx)
         return {"third": jp.zeros((4, 2, 2, 3)), "wrist": jp.zeros((4, 2, 2, 3))}
 
     shaping = lambda params, imgs: params  # noqa: E731  (the "predictor" returns p itself)

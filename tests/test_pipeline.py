@@ -145,7 +145,8 @@ def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_
     shaping = fit_predictor.shaping(net_p)
     policy, _ = tr.group_context(task, runs[:1], flow, bank_size, 0, shaping)
     net = tr.residual_net(**build.net_sizes(cfg))
-    env, update, tx = tr._programs(task, policy, net, pcfg, float(cfg.residual.alpha), shaping, 3, None)
+    env, update, tx = tr._programs(task, policy, net, pcfg, float(cfg.residual.alpha), shaping, 3, None,
+                                   float(cfg.compact_share))
 
     def roll(order):
         _, ctx = tr.group_context(task, [runs[i] for i in order], flow, bank_size, 0, shaping)

@@ -95,13 +95,15 @@ for s in "$@"; do
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
     # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)
     # the group counts (phase runs stepped as one batch; group g is phase g % 3), POLICY_CONTACTS
-    # (default phase) the contact models (phase: each group on its phase model; full), one
-    # program each.
+    # (default phase) the contact models (phase: each group on its phase model; full),
+    # POLICY_SHARES (default 0.25) the compact_share values (1: per-env work for the whole batch),
+    # one program each.
     bench-policy) for pb in ${POLICY_BATCHES:-2048}; do for pg in ${POLICY_GROUPS:-1}; do
-             for pc in ${POLICY_CONTACTS:-phase}; do
-             step "bench-policy-$pb-g$pg-$pc" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" \
+             for pc in ${POLICY_CONTACTS:-phase}; do for ps in ${POLICY_SHARES:-0.25}; do
+             step "bench-policy-$pb-g$pg-$pc-s$ps" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" \
                bench.render_only=true bench.policy_batch="$pb" bench.policy_groups="$pg" contacts="$pc" \
-               --json "$DEV/res/bench_policy_${pb}_g${pg}_$pc.json" || break 3; done; done; done ;;
+               compact_share="$ps" --json "$DEV/res/bench_policy_${pb}_g${pg}_${pc}_s$ps.json" || break 4
+             done; done; done; done ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ${DEMO_ARGS:-} ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ;;
     # ablate: base-recipe variants (ablate.variants) side by side, rolled out from training starts.

@@ -18,6 +18,10 @@ The env is grouped (ppo.make_update's `groups`): G phase runs, each with its own
 as one batch, which keeps a GPU busier than G runs of B; the base and the residual's frozen
 features run per group (vmapped over the context). G = 1 is a single phase.
 
+Per-env work that a step needs for a few envs only (the base re-planning, about 1 env in H per
+step, with the third-person view only the base reads; restarts; the predictor's terminal
+images) runs for those envs alone, gathered into fixed slots (`compact_share`, frx.compact).
+
 `phase_tasks` (one WrenchTask per group, static) steps each group's physics on its own phase
 model (`WrenchTask.for_phase`: only the contact pairs that phase can touch). Groups with the same
 model are stepped as one batch (INSERT and ROTATE share theirs); the env state keeps `task`'s
@@ -34,6 +38,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+from frx import compact
 from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.ppo import Env
@@ -83,17 +88,25 @@ def sample_starts(task: WrenchTask, bank: dict, phase: jax.Array, key: jax.Array
                   n_rows: jax.Array | None = None) -> EnvState:
     """n episode starts drawn from a bank, as fresh episodes of `phase` only (jit-able). `n_rows`
     (traced): draw from the bank's first `n_rows` rows only (a bank padded to a fixed size)."""
-    k_idx, k_tmpl = jax.random.split(key)
-    keys = jax.random.split(k_tmpl, n)
-    template = jax.vmap(task.reset)(keys)
-    idx = jax.random.randint(k_idx, (n,), 0, bank["variant"].shape[0] if n_rows is None else n_rows)
-    rows = jax.tree.map(lambda x: x[idx], bank)
+    return start_rows(task, bank, phase, jax.random.split(key, n), n_rows)
+
+
+def start_rows(task: WrenchTask, bank: dict, phase: jax.Array, keys: jax.Array,
+               n_rows: jax.Array | None = None) -> EnvState:
+    """sample_starts with one key per start (keys [n, 2]): start i follows from keys[i] alone,
+    so restarting a gathered few envs draws what restarting all would have drawn for them."""
+    def one(key):
+        k_idx, k_tmpl = jax.random.split(key)
+        i = jax.random.randint(k_idx, (), 0, bank["variant"].shape[0] if n_rows is None else n_rows)
+        return task.reset(k_tmpl), jax.tree.map(lambda x: x[i], bank), k_tmpl
+    template, rows, tmpl_keys = jax.vmap(one)(keys)
+    n = keys.shape[0]
     s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, template)
     # A damaged bank row (NaN state) never reaches a policy: that env starts as the fresh reset
     # it was templated on, already done (a failed episode) and counted as a numerical reset.
     bad = ~finite_state(s)
     s = jax.tree.map(lambda a, b: jp.where(bad.reshape(bad.shape + (1,) * (a.ndim - 1)), a, b), template, s)
-    return s.replace(key=keys, done=bad, success=jp.zeros(n, bool),
+    return s.replace(key=tmpl_keys, done=bad, success=jp.zeros(n, bool),
                      phase_step=jp.zeros(n, jp.int32), nan_resets=bad.astype(jp.int32),
                      diverged=jp.zeros(n, bool), final_phase=jp.full((n,), phase, jp.int32))
 
@@ -102,12 +115,15 @@ Shaping = Callable[[Any, dict], jax.Array]  # (params, {view: [B, H, W, 3]}) -> 
 
 
 def terminal_reward(success: jax.Array, shaping: Shaping | None, params: Any,
-                    render: Callable[[], dict], use_shaping: Any = True) -> jax.Array:
-    """beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight, paper Eq. 8), [B] float32.
+                    render: Callable[[jax.Array | None], dict], use_shaping: Any = True,
+                    capacity: int | None = None) -> jax.Array:
+    """beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight, paper Eq. 8), [..., B] float32.
 
-    `render` makes the terminal observation; it and the predictor run only in steps where some
-    env succeeded (episodes end in success rarely) and `use_shaping` (traced) is on; the product
-    is exactly 0 where beta is 0, and with `use_shaping` off the reward is exactly beta.
+    `render(idx)` makes the terminal observations of rows idx (frx.compact: [..., n] indices, or
+    None for every row); it and the predictor run only for the rows that succeeded, in
+    `capacity` slots where they fit (default: the whole batch), and only where `use_shaping`
+    (traced) is on. The product is exactly 0 where beta is 0, and with `use_shaping` off the
+    reward is exactly beta.
     """
     beta = success.astype(jp.float32)
     if shaping is None:
@@ -115,8 +131,10 @@ def terminal_reward(success: jax.Array, shaping: Shaping | None, params: Any,
     # Grouped: `use_shaping` [G] against success [G, B] (and a vmapped `shaping`).
     use = jp.asarray(use_shaping)
     use = jp.broadcast_to(use.reshape(use.shape + (1,) * (success.ndim - use.ndim)), success.shape)
-    p = jax.lax.cond(jp.any(success & use), lambda: shaping(params, render()).astype(jp.float32),
-                     lambda: jp.zeros_like(beta))
+    scored = success & use
+    cap = success.shape[-1] if capacity is None else capacity
+    p = compact.update_rows(scored, cap, jp.zeros_like(beta),
+                            lambda idx: shaping(params, render(idx)).astype(jp.float32))
     return jp.where(use, jp.where(success, beta * p, 0.0), beta)
 
 
@@ -152,15 +170,28 @@ def grouped_physics(task: WrenchTask, groups: int, num_envs: int,
 
 def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha: float,
              shaping: Shaping | None = None, groups: int = 1,
-             phase_tasks: tuple[WrenchTask, ...] | None = None) -> Env:
-    """The grouped env of `groups` phase runs of `num_envs` envs each (see the module doc)."""
+             phase_tasks: tuple[WrenchTask, ...] | None = None, compact_share: float = 1.0) -> Env:
+    """The grouped env of `groups` phase runs of `num_envs` envs each (see the module doc).
+
+    `compact_share` < 1: the per-env work only some envs need in a step (the base re-planning,
+    with the third-person view it alone reads; restarts from the bank; terminal images for the
+    predictor) runs for that share of each group's envs, gathered (frx.compact), when that many
+    suffice, and for all of them otherwise. Each env draws its chunk and its restart from its
+    own key, so its rows are the same whichever way they were computed (up to float rounding)."""
     G, B = groups, num_envs
+    cap = compact.capacity_for(B, compact_share)
     physics = grouped_physics(task, G, B, phase_tasks)
-    images = jax.vmap(task.images)
-    flat = lambda t: jax.tree.map(lambda x: x.reshape((G * B,) + x.shape[2:]), t)  # noqa: E731
-    grouped = lambda t: jax.tree.map(lambda x: x.reshape((G, B) + x.shape[1:]), t)  # noqa: E731
-    starts = jax.vmap(lambda bank, phase, key: sample_starts(task, bank, phase, key, B))
-    sample_chunk = jax.vmap(policy.sample_chunk)
+    # [G, n, ...] <-> [G * n, ...] (explicit sizes: some MJX leaves have zero-length axes)
+    flat = lambda t, n=B: jax.tree.map(lambda x: x.reshape((G * n,) + x.shape[2:]), t)  # noqa: E731
+    grouped = lambda t, n=B: jax.tree.map(lambda x: x.reshape((G, n) + x.shape[1:]), t)  # noqa: E731
+
+    def view(es: EnvState, name: str) -> jax.Array:  # [G, n] states -> [G, n, H, W, 3]
+        n = es.phase.shape[1]
+        return grouped(jax.vmap(lambda st: task.image(st, name))(flat(es, n)), n)
+
+    def starts(bank, phase, keys):  # keys [G, n, 2]: one per start
+        return jax.vmap(lambda b, p, k: start_rows(task, b, p, k))(bank, phase, keys)
+    sample_chunk = jax.vmap(base_lib.per_row(policy.sample_chunk))
     features = jax.vmap(frozen_wrist_features)
     shaping_g = jax.vmap(shaping) if shaping is not None else None
 
@@ -168,17 +199,21 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         return tuple(jp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0))
 
     def observe(ctx: ResidualContext, es: EnvState, chunk, keys):
-        es_flat = flat(es)
-        imgs = grouped(images(es_flat))
-        obs = {"third": imgs["third"], "wrist": imgs["wrist"],
-               "proprio": grouped(jax.vmap(task.proprio)(es_flat))}
-        action, chunk = base_lib.act(policy, ctx.base_params, obs, es.phase, chunk, keys, sample=sample_chunk)
-        return ({"wrist_feat": features(ctx.trunk_params, imgs["wrist"]), "proprio": obs["proprio"],
+        wrist = view(es, "wrist")
+        proprio = grouped(jax.vmap(task.proprio)(flat(es)))
+
+        def base_obs_rows(idx):  # the third-person view is the base's alone: re-planning rows only
+            return {"third": view(compact.gather(es, idx), "third"), "wrist": compact.gather(wrist, idx),
+                    "proprio": compact.gather(proprio, idx)}
+
+        action, chunk = base_lib.act(policy, ctx.base_params, base_obs_rows, es.phase, chunk, keys,
+                                     sample=sample_chunk, capacity=cap)
+        return ({"wrist_feat": features(ctx.trunk_params, wrist), "proprio": proprio,
                  "base_action": action}, action, chunk)
 
     def reset(keys, ctx: ResidualContext):
         k_s, k_b = split2(keys)
-        es = starts(ctx.bank, ctx.phase, k_s)
+        es = starts(ctx.bank, ctx.phase, base_lib.row_keys(k_s, (G, B)))
         chunk = jax.tree.map(lambda x: jp.broadcast_to(x, (G,) + x.shape), base_lib.initial_state(policy, B))
         obs, action, chunk = observe(ctx, es, chunk, k_b)
         return ResidualEnvState(es, chunk, action, ctx), obs
@@ -188,16 +223,13 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         action = s.base_action + alpha * residual
         nxt = physics(s.task, action)
         beta = terminal_reward(nxt.success & ~s.task.done, shaping_g, s.ctx.shaping_params,
-                               lambda: grouped(images(flat(nxt))), s.ctx.use_shaping)
+                               lambda idx: {v: view(compact.gather(nxt, idx), v) for v in ("third", "wrist")},
+                               s.ctx.use_shaping, capacity=cap)
         done = nxt.done
-
-        def restart(nxt):
-            fresh = starts(s.ctx.bank, s.ctx.phase, k_s)
-            return jax.tree.map(lambda a, b: jp.where(done.reshape(done.shape + (1,) * (a.ndim - 2)), a, b),
-                                fresh, nxt)
-
-        # Drawing starts costs a reset and a forward per env: only pay it when an episode ended.
-        es = jax.lax.cond(jp.any(done), restart, lambda x: x, nxt)
+        # Drawing starts costs a reset and a forward per env: only for the envs that ended.
+        start_keys = base_lib.row_keys(k_s, (G, B))
+        es = compact.update_rows(done, cap, nxt, lambda idx: starts(
+            s.ctx.bank, s.ctx.phase, compact.gather(start_keys, idx)))
         # A restarted env gets a fresh chunk (the phase check alone would miss GRASP -> GRASP).
         chunk = s.chunk._replace(index=jp.where(done, policy.horizon, s.chunk.index))
         obs, base_action, chunk = observe(s.ctx, es, chunk, k_b)

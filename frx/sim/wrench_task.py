@@ -537,12 +537,15 @@ class WrenchTask:
         return Renderer(self.mj_model, self.camera_config)
 
     @full_precision
+    def image(self, state: EnvState, view: str) -> jax.Array:
+        """One camera ("third" or "wrist"), RGB uint8 [H, W, 3]."""
+        size = jp.asarray(self.variant_geom_size)[state.variant]
+        cam = {"third": self.idx.third_cam, "wrist": self.idx.wrist_cam}[view]
+        return self.renderer.render(state.data, size, cam)[0]
+
     def images(self, state: EnvState) -> dict[str, jax.Array]:
         """Both cameras, RGB uint8 [H, W, 3] (depth is available from `renderer` directly)."""
-        size = jp.asarray(self.variant_geom_size)[state.variant]
-        third, _ = self.renderer.render(state.data, size, self.idx.third_cam)
-        wrist, _ = self.renderer.render(state.data, size, self.idx.wrist_cam)
-        return {"third": third, "wrist": wrist}
+        return {view: self.image(state, view) for view in ("third", "wrist")}
 
     @cached_property
     def batched(self) -> BatchedTask:

@@ -80,7 +80,8 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
         t_train = 0.0
 
     net = build.residual_net(cfg)
-    rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes)
+    rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes,
+                              float(cfg.compact_share))
     d = run_dir / "demos"
     banks = {GRASP: state_io.load(d / "start_grasp.npz"), INSERT: state_io.load(d / "start_insert.npz"),
              ROTATE: state_io.load(d / "start_rotate.npz")}

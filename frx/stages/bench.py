@@ -58,10 +58,12 @@ def stage(job) -> dict:
         from frx.stages.train_base import make_policy
 
         r = measure_policy_loop(task, make_policy(build.flow_config(job.cfg)), int(b.policy_batch),
-                                int(b.steps), int(b.policy_groups), contacts=str(job.cfg.contacts))
+                                int(b.steps), int(b.policy_groups), contacts=str(job.cfg.contacts),
+                                compact_share=float(job.cfg.compact_share))
         result["policy_loop"] = r
         print(f"with the base policy in the loop (residual env, zero residual), {r['groups']} "
-              f"group(s) x {r['batch']} envs, contacts={r['contacts']}: {r['steps_per_s']:.0f} "
+              f"group(s) x {r['batch']} envs, contacts={r['contacts']}, compact_share={r['compact_share']}: "
+              f"{r['steps_per_s']:.0f} "
               f"steps/s (compile {r['compile_s']:.1f} s)")
     if b.scaling_per_device:
         from frx.bench import scaling

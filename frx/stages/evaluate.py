@@ -16,11 +16,11 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
-from frx import parallel
+from frx import compact, parallel
 from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.networks import ActorCritic
-from frx.rl.residual_env import base_obs, sample_starts
+from frx.rl.residual_env import sample_starts
 from frx.sim import state_io
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 
@@ -63,27 +63,50 @@ class _Switched:
         return jp.take_along_axis(chunks, obs["phase"][None, :, None, None], 0)[0]
 
 
-@functools.cache  # one traced program per (task, policy, net, alpha, n) in a process: stages share it
-def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: int):
+@functools.cache  # one traced program per (task, policy, net, alpha, n, share) in a process: stages share it
+def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: int,
+                 compact_share: float = 1.0):
+    """`compact_share` < 1: the base re-plans, with the views only it reads, for that share of
+    the envs at a time, gathered (frx.compact), when that many suffice; finished envs never
+    re-plan. Base-only methods render no view every step: the base reads both only when it
+    re-plans, and the residual branch (wrist view, frozen features, the residual nets) runs
+    only for methods that use it."""
     switched = _Switched(policy)
-    images = jax.vmap(task.images)
+    view = {v: jax.vmap(lambda st, v=v: task.image(st, v)) for v in ("third", "wrist")}
+    cap = compact.capacity_for(n, compact_share)
     max_steps = sum(task.config.horizons)
+    side = (task.camera_config.height, task.camera_config.width, 3)
 
     def control(method: Method, es, chunk, carries, prev_phase, key):
-        imgs = images(es)
-        obs = dict(base_obs(task, es, imgs), phase=es.phase)
-        action, chunk = base_lib.act(switched, method.base_params, obs, es.phase, chunk, key)
-        res, new_carries = [], []
-        for k in range(3):
-            o = {"wrist_feat": frozen_wrist_features(method.trunk_params[k], imgs["wrist"]),
-                 "proprio": obs["proprio"], "base_action": action}
-            start = (es.phase == k) & (prev_phase != k)
-            mean, _, _, c = net.apply(method.residual_params[k], carries[k],
-                                      jax.tree.map(lambda x: x[None], o), start[None])
-            res.append(mean[0])
-            new_carries.append(c)
-        res = jp.take_along_axis(jp.stack(res), es.phase[None, :, None], 0)[0]
-        return jp.where(method.use_residual, action + alpha * res, action), chunk, tuple(new_carries)
+        proprio = jax.vmap(task.proprio)(es)
+        wrist = jax.lax.cond(method.use_residual, lambda: view["wrist"](es),
+                             lambda: jp.zeros((n,) + side, jp.uint8))
+
+        def obs_rows(idx):
+            sub = compact.gather(es, idx)
+            w = jax.lax.cond(method.use_residual, lambda: compact.gather(wrist, idx),
+                             lambda: view["wrist"](sub))
+            return {"third": view["third"](sub), "wrist": w, "proprio": compact.gather(proprio, idx),
+                    "phase": compact.gather(es.phase, idx)}
+
+        action, chunk = base_lib.act(switched, method.base_params, obs_rows, es.phase, chunk, key,
+                                     capacity=cap, live=~es.done)
+
+        def with_residual(carries):
+            res, new_carries = [], []
+            for k in range(3):
+                o = {"wrist_feat": frozen_wrist_features(method.trunk_params[k], wrist),
+                     "proprio": proprio, "base_action": action}
+                start = (es.phase == k) & (prev_phase != k)
+                mean, _, _, c = net.apply(method.residual_params[k], carries[k],
+                                          jax.tree.map(lambda x: x[None], o), start[None])
+                res.append(mean[0])
+                new_carries.append(c)
+            res = jp.take_along_axis(jp.stack(res), es.phase[None, :, None], 0)[0]
+            return action + alpha * res, tuple(new_carries)
+
+        out, carries = jax.lax.cond(method.use_residual, with_residual, lambda c: (action, c), carries)
+        return out, chunk, carries
 
     @jax.jit
     def rollout(method: Method, start_state, key) -> Outcome:
@@ -294,7 +317,8 @@ def stage(job) -> dict:
     banks = banks_from(run_dir)
     episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
     net = build.residual_net(cfg)
-    rollout = make_rollout(task, policy, net, float(cfg.residual.alpha), episodes * seeds)
+    rollout = make_rollout(task, policy, net, float(cfg.residual.alpha), episodes * seeds,
+                           float(cfg.compact_share))
     g = cfg.eval.granularities
     g = list(GRANULARITIES) if g == "all" else ([g] if isinstance(g, str) else list(g))
     all_g = [x for x in GRANULARITIES if x in g]

@@ -76,4 +76,5 @@ def rollout_parts(cfg, task: WrenchTask, run_dir: Path):
 
     policy, bases = load_bases(task, build.flow_config(cfg), run_dir)
     net = build.residual_net(cfg)
-    return bases, net, lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n)
+    return bases, net, lambda n: ev.make_rollout(task, policy, net, float(cfg.residual.alpha), n,
+                                                 float(cfg.compact_share))

@@ -48,7 +48,8 @@ class PhaseRun(NamedTuple):
 
 def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, warmup_iters: int,
         iters: int, alpha: float, seed: int, net_sizes: dict, bank_size: int, shaping=None,
-        checkpoint_every: int = 10, contacts: str = "full", program_groups: int = 0) -> list[dict]:
+        checkpoint_every: int = 10, contacts: str = "full", program_groups: int = 0,
+        compact_share: float = 1.0) -> list[dict]:
     """Train the residuals of `runs` together: one PPO program over len(runs) groups whose
     envs the simulator steps as one batch (ppo.make_update's `groups`). Each run computes what
     it would alone (same keys, own optimiser and losses) and keeps its own curve, checkpoints,
@@ -57,11 +58,13 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     `contacts`: "phase" steps each run's physics on its phase model (only the contact pairs
     that phase can touch; `WrenchTask.for_phase`), "full" on the full model.
     `program_groups` > 0: the program always has that many groups (more runs train in turns of
-    that many; fewer are padded with copies of the first run, whose results are dropped)."""
+    that many; fewer are padded with copies of the first run, whose results are dropped).
+    `compact_share`: the env's per-env work for that share of envs at a time (make_env)."""
     if program_groups and len(runs) > program_groups:
         return [m for i in range(0, len(runs), program_groups)
                 for m in run(task, runs[i:i + program_groups], flow, ppo_cfg, warmup_iters, iters, alpha,
-                             seed, net_sizes, bank_size, shaping, checkpoint_every, contacts, program_groups)]
+                             seed, net_sizes, bank_size, shaping, checkpoint_every, contacts, program_groups,
+                             compact_share)]
     for r in runs:
         r.out_dir.mkdir(parents=True, exist_ok=True)
     fps = [_fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, r.phase,
@@ -74,7 +77,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
             part = [i for i, (_, done, _) in enumerate(resumed) if done == d]
             for i, m in zip(part, run(task, [runs[i] for i in part], flow, ppo_cfg, warmup_iters, iters,
                                       alpha, seed, net_sizes, bank_size, shaping, checkpoint_every,
-                                      contacts, program_groups),
+                                      contacts, program_groups, compact_share),
                             strict=True):
                 out[i] = m
         return [out[i] for i in range(len(runs))]
@@ -86,7 +89,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     policy, ctx = group_context(task, padded, flow, bank_size, seed, shaping)
     net = residual_net(**net_sizes)
     phase_tasks = tuple(task.for_phase(r.phase) for r in padded) if contacts == "phase" else None
-    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, P, phase_tasks)
+    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, P, phase_tasks, compact_share)
     ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * P), env, net, ppo_cfg, ctx, groups=P)
     opt = jax.vmap(tx.init)(ts.params)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
@@ -200,8 +203,8 @@ def _fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, phase
 
 @functools.cache  # phases (and reward kinds) with the same shapes share one traced program
 def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: float, shaping, groups: int = 1,
-              phase_tasks: tuple | None = None):
-    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping, groups, phase_tasks)
+              phase_tasks: tuple | None = None, compact_share: float = 1.0):
+    env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping, groups, phase_tasks, compact_share)
     update, tx = ppo.make_update(env, net, ppo_cfg, groups)
     return env, update, tx
 
@@ -247,7 +250,8 @@ def stage(jobs: list) -> list[dict]:
     ms = run(jobs[0].task, runs, build.flow_config(cfg), build.ppo_config(cfg), int(r.warmup_iters),
              int(r.iters), float(r.alpha), int(cfg.seed), build.net_sizes(cfg), int(r.bank_size),
              shaping=fit_predictor.shaping(net_p), checkpoint_every=int(r.checkpoint_every),
-             contacts=str(cfg.contacts), program_groups=int(r.program_groups))
+             contacts=str(cfg.contacts), program_groups=int(r.program_groups),
+             compact_share=float(cfg.compact_share))
     for job, m in zip(jobs, ms, strict=True):
         print(f"train-residual phase {job.k} -> {job.out}: {m['samples']} samples, "
               f"final success {m['final_success']}, {m['wall_time_s']:.1f}s")
