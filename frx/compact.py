@@ -4,9 +4,10 @@ A batched env step often has per-env work that only some envs need this step: a 
 re-planning its chunk (about 1 env in H per step), an episode restarting from a bank, a
 terminal state to render and score. Under `vmap` a `lax.cond` becomes a select, so the plain way
 computes it for every env whenever any env needs it. `update_rows` gathers the rows that need
-it into `capacity` slots, computes those, and scatters them back; when more rows need it than
-fit (the first step, when every chunk runs out at once), it computes the whole batch; when none
-does, nothing. The three branches give the same rows wherever the computation is row-wise.
+it into `capacity` slots, computes those, and scatters them back, as many times as it takes
+(the first step, when every chunk runs out at once, takes B / capacity turns; the usual one,
+one; none, when no row needs it). The computation is traced once, at `capacity` rows, and gives
+the same rows as computing them all wherever it is row-wise.
 
 Rows are the last batch axis; any leading axes (the grouped env's G) are kept: each leading
 index gathers its own rows.
@@ -69,22 +70,22 @@ def scatter(tree: Any, idx: jax.Array, rows: Any) -> Any:
 def update_rows(mask: jax.Array, capacity: int, current: Any, compute: Callable[[jax.Array], Any]) -> Any:
     """`current` (leaves [..., B, *rest]) with the rows where `mask` [..., B] holds replaced by
     `compute(idx)`'s, where `compute` maps row indices [..., n] to those rows' new values
-    ([..., n, *rest]). It is called with `capacity` slots when every leading index has at most
-    that many rows to do, with idx None (all B rows, in order) otherwise, and not at all when no
-    row needs it; rows outside `mask` keep `current` in every case. `gather(tree, idx)` reads a
-    batch's rows for either form."""
+    ([..., n, *rest]); rows outside `mask` keep `current`. With `capacity` < B it is called with
+    `capacity` slots, once per `capacity` rows to do (a `while_loop`: not at all when no row
+    needs it, once in the usual step, B / capacity times when every row does), so it is traced
+    once; with `capacity` >= B once with idx None (all B rows, in order), only when some row
+    needs it. `gather(tree, idx)` reads a batch's rows for either form."""
     b = mask.shape[-1]
     if capacity >= b:
         return jax.lax.cond(jp.any(mask), lambda: _whole(mask, current, compute), lambda: current)
-    most = jp.max(jp.sum(mask.reshape(-1, b), axis=-1))
 
-    def compact(_):
-        idx = rows_where(mask, capacity)
-        return scatter(current, idx, compute(idx))
+    def chunk(carry):
+        todo, out = carry
+        idx = rows_where(todo, capacity)
+        return scatter(todo, idx, jp.zeros(idx.shape, bool)), scatter(out, idx, compute(idx))
 
-    branch = jp.where(most == 0, 0, jp.where(most <= capacity, 1, 2))
-    whole = lambda _: _whole(mask, current, compute)  # noqa: E731
-    return jax.lax.switch(branch, [lambda _: current, compact, whole], None)
+    _, out = jax.lax.while_loop(lambda c: jp.any(c[0]), chunk, (mask, current))
+    return out
 
 
 def _whole(mask, current, compute):

@@ -211,8 +211,8 @@ class Config:
     contacts: str = choice("phase", ("phase", "full"), "contact pairs of train-residual's env")
     # Per-env work only some envs need in a step (the base re-planning its chunk, with the
     # third-person view only it reads; restarts from a bank; terminal images for the predictor)
-    # runs for this share of a batch at a time, gathered, when that many suffice, and for the
-    # whole batch otherwise (frx.compact). An execution setting: each env draws from its own key,
+    # runs for this share of a batch at a time, gathered, in as many turns as it takes (one in
+    # the usual step; frx.compact). An execution setting: each env draws from its own key,
     # so its rows come out the same either way (up to float rounding), and no stage's config
     # hash covers it. 1: always the whole batch.
     compact_share: float = num(0.25, gt=0, le=1, allowed="(0, 1]",

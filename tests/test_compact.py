@@ -34,8 +34,10 @@ def test_update_rows_matches_computing_every_row_in_each_branch():
         for cap in (1, 2, 4, 8):
             out = np.asarray(run(jp.asarray(mask), cap))
             np.testing.assert_array_equal(out, _reference(mask, np.asarray(current), np.asarray(x) * 10))
-    # The gathered branch asks for `capacity` rows, the whole one for all (idx None).
+    # Traced at `capacity` rows (in turns where more need it), the whole batch (idx None) only
+    # when the capacity is the batch.
     assert {None if i is None else i.shape for i in seen} == {None, (G, 1), (G, 2), (G, 4)}
+    assert len(seen) == 4  # once per program
 
 
 def test_rows_where_lists_the_rows_then_fills_out_of_range():

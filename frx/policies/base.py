@@ -62,13 +62,13 @@ def act(policy: BasePolicy, params: Any, obs: Any, phase: jax.Array, state: Chun
     `obs` is the batch's observations, or a function from row indices to those rows'
     observations (frx.compact's idx: [..., n], or None for all), so that inputs only the base
     reads (the third-person view) are made for the re-planning rows alone. Sampling runs for
-    `capacity` gathered rows when that many suffice (default: the whole batch), never when no
-    env re-plans; each env's chunk is drawn from its own key (split from `key`, one per leading
-    index), so it is the same whichever way it was sampled. `live` (bool, like `phase`): envs
-    that need actions at all; finished episodes of an evaluation do not re-plan. `sample`
-    (default `per_row(policy.sample_chunk)`) takes (params, obs rows, keys rows) and may be
-    vmapped over leading group axes ([G, B] envs with per-group params and keys): the
-    bookkeeping is elementwise over any leading axes."""
+    `capacity` gathered rows at a time, in as many turns as it takes (default: the whole batch
+    at once), never when no env re-plans; each env's chunk is drawn from its own key (split
+    from `key`, one per leading index), so it is the same whichever way it was sampled.
+    `live` (bool, like `phase`): envs that need actions at all; finished episodes of an
+    evaluation do not re-plan. `sample` (default `per_row(policy.sample_chunk)`) takes (params,
+    obs rows, keys rows) and may be vmapped over leading group axes ([G, B] envs with per-group
+    params and keys): the bookkeeping is elementwise over any leading axes."""
     sample = sample or per_row(policy.sample_chunk)
     need = (state.index >= policy.horizon) | (phase != state.phase)
     if live is not None:

@@ -175,8 +175,8 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
 
     `compact_share` < 1: the per-env work only some envs need in a step (the base re-planning,
     with the third-person view it alone reads; restarts from the bank; terminal images for the
-    predictor) runs for that share of each group's envs, gathered (frx.compact), when that many
-    suffice, and for all of them otherwise. Each env draws its chunk and its restart from its
+    predictor) runs for that share of each group's envs at a time, gathered (frx.compact), in as
+    many turns as it takes (one in the usual step). Each env draws its chunk and its restart from its
     own key, so its rows are the same whichever way they were computed (up to float rounding)."""
     G, B = groups, num_envs
     cap = compact.capacity_for(B, compact_share)

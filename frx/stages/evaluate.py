@@ -67,7 +67,7 @@ class _Switched:
 def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: int,
                  compact_share: float = 1.0):
     """`compact_share` < 1: the base re-plans, with the views only it reads, for that share of
-    the envs at a time, gathered (frx.compact), when that many suffice; finished envs never
+    the envs at a time, gathered (frx.compact), in as many turns as it takes; finished envs never
     re-plan. Base-only methods render no view every step: the base reads both only when it
     re-plans, and the residual branch (wrist view, frozen features, the residual nets) runs
     only for methods that use it."""
