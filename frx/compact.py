@@ -37,17 +37,14 @@ def rows_where(mask: jax.Array, capacity: int) -> jax.Array:
     return idx.reshape(mask.shape[:-1] + (capacity,)).astype(jp.int32)
 
 
-def _lead(idx: jax.Array) -> int:
-    return idx.ndim - 1
-
-
 def gather(tree: Any, idx: jax.Array | None) -> Any:
     """Rows idx [..., K] of leaves [..., B, *rest] -> [..., K, *rest] (fill rows read row B-1);
     idx None: every row (the tree itself)."""
     if idx is None:
         return tree
+    lead = idx.ndim - 1
+
     def one(x):
-        lead = _lead(idx)
         return jp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - lead - 1)), axis=lead,
                                   mode="clip")
     return jax.tree.map(one, tree)
@@ -55,7 +52,7 @@ def gather(tree: Any, idx: jax.Array | None) -> Any:
 
 def scatter(tree: Any, idx: jax.Array, rows: Any) -> Any:
     """`tree` with rows idx [..., K] replaced by `rows` (leaves [..., K, *rest]); fill rows dropped."""
-    lead = _lead(idx)
+    lead = idx.ndim - 1
     m = math.prod(idx.shape[:-1])  # explicit: some leaves (MJX's) have zero-length axes
 
     def one(x, r):

@@ -73,10 +73,6 @@ def stack_contexts(ctxs: list):
     return jax.tree.map(lambda *x: jp.stack([jp.asarray(v) for v in x]), *ctxs)
 
 
-def base_obs(task: WrenchTask, state: EnvState, imgs: dict) -> dict:
-    return {"third": imgs["third"], "wrist": imgs["wrist"], "proprio": jax.vmap(task.proprio)(state)}
-
-
 def fixed_size_bank(bank: dict[str, np.ndarray], size: int, seed: int) -> dict[str, np.ndarray]:
     """Resample a bank to `size` entries, so banks of every phase have the same shapes."""
     n = bank["variant"].shape[0]
