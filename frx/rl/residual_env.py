@@ -94,14 +94,15 @@ def start_rows(task: WrenchTask, bank: dict, phase: jax.Array, keys: jax.Array,
     def one(key):
         k_idx, k_tmpl = jax.random.split(key)
         i = jax.random.randint(k_idx, (), 0, bank["variant"].shape[0] if n_rows is None else n_rows)
-        return task.reset(k_tmpl), jax.tree.map(lambda x: x[i], bank), k_tmpl
+        return task.fresh(k_tmpl), jax.tree.map(lambda x: x[i], bank), k_tmpl
     template, rows, tmpl_keys = jax.vmap(one)(keys)
     n = keys.shape[0]
-    s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, template)
     # A damaged bank row (NaN state) never reaches a policy: that env starts as the fresh reset
     # it was templated on, already done (a failed episode) and counted as a numerical reset.
+    s = jax.vmap(state_io.assign)(rows, template)
     bad = ~finite_state(s)
     s = jax.tree.map(lambda a, b: jp.where(bad.reshape(bad.shape + (1,) * (a.ndim - 1)), a, b), template, s)
+    s = jax.vmap(task.derived)(s)  # one derive for both: the row's or the fresh reset's poses
     return s.replace(key=tmpl_keys, done=bad, success=jp.zeros(n, bool),
                      phase_step=jp.zeros(n, jp.int32), nan_resets=bad.astype(jp.int32),
                      diverged=jp.zeros(n, bool), final_phase=jp.full((n,), phase, jp.int32))

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
-from frx.sim.wrench_task import EnvState, WrenchTask, derive, full_precision
+from frx.sim.wrench_task import EnvState, WrenchTask
 
 _DATA_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time", "qacc_warmstart")
 
@@ -60,15 +60,21 @@ def restore(task: WrenchTask, arrays: dict[str, np.ndarray]) -> EnvState:
 def _restorer(task: WrenchTask, n: int):
     """One compiled restore per (task, batch size), shared by every caller in a process."""
     def restore_batch(arrays):
-        template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
+        template = jax.vmap(task.fresh)(jax.random.split(jax.random.PRNGKey(0), n))
         return jax.vmap(lambda r, t: from_arrays(task, r, t))(arrays, template)
 
     return jax.jit(restore_batch)
 
 
 def from_arrays(task: WrenchTask, arrays: dict[str, jax.Array], template: EnvState) -> EnvState:
-    """Pure, jit-able restore of ONE env from one row of bank arrays (vmap it over a batch)."""
+    """Pure, jit-able restore of ONE env from one row of bank arrays (vmap it over a batch).
+    The template gives only the fields a bank does not store: `task.fresh` suffices."""
+    return task.derived(assign(arrays, template))
+
+
+def assign(arrays: dict[str, jax.Array], template: EnvState) -> EnvState:
+    """`template` with the stored fields of one bank row, poses not yet derived (`from_arrays`
+    derives them)."""
     data = template.data.replace(**{k: arrays[f"data.{k}"] for k in _DATA_FIELDS})
     fields = {f: arrays[f] for f in template.__dataclass_fields__ if f != "data" and f in arrays}
-    state = template.replace(data=data, **fields)
-    return state.replace(data=full_precision(derive)(task.model_of(state), state.data))
+    return template.replace(data=data, **fields)

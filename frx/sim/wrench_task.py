@@ -345,9 +345,18 @@ class WrenchTask:
         return jp.pi / 6.0 - jp.arccos(c)
 
     # ----------------------------------------------------------------- reset
-    @full_precision
     def reset(self, key: jax.Array, variant: jax.Array | None = None) -> EnvState:
         """A fresh episode at the start of GRASP with randomized fixtures, nut angle, variant."""
+        return self.derived(self.fresh(key, variant))
+
+    @full_precision
+    def derived(self, state: EnvState) -> EnvState:
+        """`state` with its poses derived from its integration state (`derive`)."""
+        return state.replace(data=derive(self.model_of(state), state.data))
+
+    def fresh(self, key: jax.Array, variant: jax.Array | None = None) -> EnvState:
+        """`reset` before `derived`: a template whose integration state a bank row overwrites
+        costs no `derive` of its own (one fewer in every restart program)."""
         cfg, idx = self.config, self.idx
         k_var, k_h, k_hy, k_b, k_n, k_next = jax.random.split(key, 6)
         if variant is None:
@@ -381,10 +390,8 @@ class WrenchTask:
         target_pos = jp.asarray(cfg.hand_start, jp.float32)
         target_quat = jp.array([1.0, 0.0, 0.0, 0.0])
         ctrl = robot.joint_targets(target_pos, target_quat, qpos[h + 3:h + 6], -1.0)
-        model = self.model_for(variant, bolt_pos)
-        data = mjx.make_data(model).replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
-                                            ctrl=ctrl)
-        data = derive(model, data)
+        data = mjx.make_data(self.model_for(variant, bolt_pos)).replace(
+            qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat, ctrl=ctrl)
         zero_i = jp.zeros((), jp.int32)
         return EnvState(
             data=data, variant=variant, bolt_pos=bolt_pos, phase=zero_i, phase_step=zero_i,

@@ -27,7 +27,7 @@ def _starts(task: WrenchTask):
     @jax.jit
     def starts(rows, phase, key):
         keys = jax.random.split(key, rows["variant"].shape[0])
-        s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, jax.vmap(task.reset)(keys))
+        s = jax.vmap(lambda r, t: state_io.from_arrays(task, r, t))(rows, jax.vmap(task.fresh)(keys))
         # Independent futures: each copy gets its own RNG key (policy sampling, resets).
         return jax.vmap(lambda st: task.begin_phase(st, phase))(s.replace(key=keys))
 
