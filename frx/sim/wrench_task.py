@@ -354,6 +354,7 @@ class WrenchTask:
         """`state` with its poses derived from its integration state (`derive`)."""
         return state.replace(data=derive(self.model_of(state), state.data))
 
+    @full_precision
     def fresh(self, key: jax.Array, variant: jax.Array | None = None) -> EnvState:
         """`reset` before `derived`: a template whose integration state a bank row overwrites
         costs no `derive` of its own (one fewer in every restart program)."""

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from frx import checkpoints
 from frx.policies.encoder import BaseEncoder
 from frx.policies.flow import FlowConfig, FlowPolicy, identity_norm
-from frx.sim.wrench_task import EnvState, WrenchTask, derive, full_precision
+from frx.sim.wrench_task import EnvState, WrenchTask
 
 E2E = "e2e"
 POLICIES = (0, 1, 2, E2E)  # phase index (0-based) or the end-to-end policy
@@ -96,11 +96,9 @@ def render_batch(task: WrenchTask, template: EnvState, arrays: dict, t: jax.Arra
     def one(tmpl, t, ep):
         s = tmpl.replace(variant=arrays["variant"][ep], bolt_pos=arrays["bolt_pos"][ep],
                          gripper=arrays["gripper"][t, ep])
-        model = task.model_of(s)
         d = s.data.replace(qpos=arrays["qpos"][t, ep], mocap_pos=arrays["mocap_pos"][ep],
                            mocap_quat=arrays["mocap_quat"][ep])
-        d = full_precision(derive)(model, d)
-        s = s.replace(data=d)
+        s = task.derived(s.replace(data=d))
         imgs = task.images(s)
         return {"third": imgs["third"], "wrist": imgs["wrist"], "proprio": task.proprio(s)}
 
@@ -137,7 +135,7 @@ def prerender(task: WrenchTask, arrays: dict, t_idx: np.ndarray, ep_idx: np.ndar
     if chunk is None:
         chunk = render_chunk(task.camera_config.height, task.camera_config.width, device_memory())
     chunk = max(1, min(chunk, n))
-    template = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), chunk))
+    template = jax.jit(jax.vmap(task.fresh))(jax.random.split(jax.random.PRNGKey(0), chunk))
     render = jax.jit(render_batch, static_argnums=0)
     parts = []
     for i in tqdm(range(0, n, chunk), desc="render demo frames", unit="chunk"):
