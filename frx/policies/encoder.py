@@ -10,6 +10,50 @@ import jax
 import jax.numpy as jp
 
 
+def _same_pads(n: int, k: int = 3, s: int = 2) -> tuple[int, int]:
+    """SAME padding (low, high) of one spatial axis, as XLA / nn.Conv define it."""
+    total = max((-(-n // s) - 1) * s + k - n, 0)
+    return total // 2, total - total // 2
+
+
+def conv_as_matmul(x: jax.Array, kernel: jax.Array, stride: int = 2) -> jax.Array:
+    """SAME convolution, NHWC x HWIO, as strided slices + one matmul (im2col): the same sum
+    as `lax.conv_general_dilated`, in ops whose gradients XLA:CPU runs fast inside loops."""
+    kh, kw, cin, cout = kernel.shape
+    h, w = x.shape[1:3]
+    (t, b), (left, r) = _same_pads(h, kh, stride), _same_pads(w, kw, stride)
+    xp = jp.pad(x, ((0, 0), (t, b), (left, r), (0, 0)))
+    ho, wo = -(-h // stride), -(-w // stride)
+    cols = [xp[:, i:i + stride * (ho - 1) + 1:stride, j:j + stride * (wo - 1) + 1:stride, :]
+            for i in range(kh) for j in range(kw)]
+    return jp.concatenate(cols, -1) @ kernel.reshape(kh * kw * cin, cout)
+
+
+class Conv3x3(nn.Module):
+    """3 x 3, stride 2, SAME convolution with nn.Conv's parameters (names, shapes, init).
+
+    On XLA:CPU a convolution's gradients are emitted as naive loop nests when the convolution
+    sits inside a loop (jax-ml/jax#12868): a train-base chunk (`lax.scan`) ran 11x slower per
+    step than the same step jitted alone, 2.3 s per 32-sample step at 64 x 64 (NOTES.md,
+    session 18). The CPU therefore computes the same sum as slices + a matmul; other backends
+    keep the convolution (cuDNN). `impl` forces either ("matmul" / "conv") for tests."""
+
+    features: int
+    impl: str = "auto"
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        impl = self.impl if self.impl != "auto" else ("matmul" if jax.default_backend() == "cpu" else "conv")
+        if impl == "matmul":
+            y = conv_as_matmul(x, kernel)
+        else:
+            y = jax.lax.conv_general_dilated(x, kernel, (2, 2), "SAME",
+                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y + bias
+
+
 class ConvTrunk(nn.Module):
     """uint8 [B, H, W, 3] -> feature map [B, H/8, W/8, C]."""
 
@@ -18,8 +62,9 @@ class ConvTrunk(nn.Module):
     @nn.compact
     def __call__(self, img):
         x = img.astype(jp.float32) / 255.0 - 0.5
-        for c in self.channels:
-            x = nn.gelu(nn.Conv(c, (3, 3), strides=(2, 2))(x))
+        for i, c in enumerate(self.channels):
+            # Named as nn.Conv's auto-names were: checkpoints and init draws are unchanged.
+            x = nn.gelu(Conv3x3(c, name=f"Conv_{i}")(x))
         return x
 
 
@@ -43,7 +88,7 @@ class ResidualTorso(nn.Module):
 
     @nn.compact
     def __call__(self, obs):
-        x = nn.gelu(nn.Conv(32, (3, 3), strides=(2, 2))(obs["wrist_feat"]))
+        x = nn.gelu(Conv3x3(32, name="Conv_0")(obs["wrist_feat"]))
         x = x.reshape(x.shape[0], -1)
         x = jp.concatenate([nn.gelu(nn.Dense(256)(x)), obs["proprio"], obs["base_action"]], -1)
         return x
