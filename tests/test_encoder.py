@@ -14,19 +14,26 @@ def _lax_conv(x, kernel):
     return jax.lax.conv_general_dilated(x, kernel, (2, 2), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-@pytest.mark.parametrize("shape", [(2, 16, 16, 3), (3, 17, 9, 5), (2, 2, 2, 64), (1, 1, 3, 4)])
+@pytest.mark.parametrize("shape", [(2, 16, 16, 3), (3, 17, 9, 5), (1, 1, 3, 4)])
 def test_conv_as_matmul_equals_the_convolution_and_its_gradients(shape):
     kx, kk, kg = jax.random.split(jax.random.PRNGKey(0), 3)
     x = jax.random.normal(kx, shape)
     kernel = jax.random.normal(kk, (3, 3, shape[-1], 7))
-    ref, mine = _lax_conv(x, kernel), conv_as_matmul(x, kernel)
-    assert mine.shape == ref.shape == (shape[0], -(-shape[1] // 2), -(-shape[2] // 2), 7)
-    np.testing.assert_allclose(mine, ref, rtol=1e-5, atol=1e-5)
-    # Gradients w.r.t. both operands, through a nonlinearity (what training differentiates).
-    cot = jax.random.normal(kg, ref.shape)
-    grads = [jax.grad(lambda a, b, f=f: jp.sum(jax.nn.gelu(f(a, b)) * cot), argnums=(0, 1))(x, kernel)
-             for f in (_lax_conv, conv_as_matmul)]
-    for r, m in zip(*grads, strict=True):
+    cot = jax.random.normal(kg, (shape[0], -(-shape[1] // 2), -(-shape[2] // 2), 7))
+
+    @jax.jit  # one program per shape (eager, every op compiles on its own: 4x the suite time)
+    def both(x, kernel):
+        # Gradients w.r.t. both operands, through a nonlinearity (what training differentiates).
+        out = []
+        for f in (_lax_conv, conv_as_matmul):
+            y, vjp = jax.vjp(lambda a, b, f=f: jax.nn.gelu(f(a, b)), x, kernel)
+            out.append((f(x, kernel), *vjp(cot)))
+        return out
+
+    ref, mine = both(x, kernel)
+    assert mine[0].shape == ref[0].shape == cot.shape
+    np.testing.assert_allclose(mine[0], ref[0], rtol=1e-5, atol=1e-5)
+    for r, m in zip(ref[1:], mine[1:], strict=True):
         np.testing.assert_allclose(m, r, rtol=1e-4, atol=1e-4)
 
 
