@@ -7,7 +7,7 @@ import jax.numpy as jp
 import numpy as np
 import pytest
 
-from frx.policies.encoder import BaseEncoder, Conv3x3, ConvTrunk, conv_as_matmul
+from frx.policies.encoder import BaseEncoder, ConvTrunk, conv_as_matmul
 
 
 def _lax_conv(x, kernel):
@@ -55,20 +55,13 @@ def test_trunk_keeps_nn_conv_parameters_and_outputs():
     key = jax.random.PRNGKey(2)
     ref_vars = _NNConvTrunk().init(key, img)
     for impl in ("matmul", "conv"):
-        class Trunk(ConvTrunk):
-            @nn.compact
-            def __call__(self, img, impl=impl):
-                x = img.astype(jp.float32) / 255.0 - 0.5
-                for i, c in enumerate(self.channels):
-                    x = nn.gelu(Conv3x3(c, impl=impl, name=f"Conv_{i}")(x))
-                return x
-
-        mine = Trunk().init(key, img)
+        trunk = ConvTrunk(impl=impl)
+        mine = trunk.init(key, img)
         # Same names, shapes and initial draws: old checkpoints load, seeds give the same nets.
         assert jax.tree.structure(mine) == jax.tree.structure(ref_vars)
         for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(ref_vars), strict=True):
             np.testing.assert_array_equal(a, b)
-        np.testing.assert_allclose(Trunk().apply(mine, img), _NNConvTrunk().apply(ref_vars, img),
+        np.testing.assert_allclose(trunk.apply(mine, img), _NNConvTrunk().apply(ref_vars, img),
                                    rtol=1e-5, atol=1e-5)
     # The production trunk (impl auto) is the same function too.
     np.testing.assert_allclose(ConvTrunk().apply(ref_vars, img), _NNConvTrunk().apply(ref_vars, img),

@@ -58,13 +58,14 @@ class ConvTrunk(nn.Module):
     """uint8 [B, H, W, 3] -> feature map [B, H/8, W/8, C]."""
 
     channels: Sequence[int] = (32, 64, 64)
+    impl: str = "auto"  # Conv3x3's
 
     @nn.compact
     def __call__(self, img):
         x = img.astype(jp.float32) / 255.0 - 0.5
         for i, c in enumerate(self.channels):
             # Named as nn.Conv's auto-names were: checkpoints and init draws are unchanged.
-            x = nn.gelu(Conv3x3(c, name=f"Conv_{i}")(x))
+            x = nn.gelu(Conv3x3(c, impl=self.impl, name=f"Conv_{i}")(x))
         return x
 
 
