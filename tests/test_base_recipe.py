@@ -55,6 +55,15 @@ def test_recipe_fits_a_synthetic_image_to_chunk_task():
     chunk = np.asarray(pol.sample_chunk(saved[0], obs, jax.random.PRNGKey(1)))
     blind = np.median(np.abs(truth - truth.mean(0)))
     assert np.median(np.abs(chunk[:, 0, :2] - truth)) < 0.5 * blind
+    # The sampled-chunk error train-base reports says the same: the trained policy's bias on the
+    # square-driven dims is well under a fresh policy's (measured 0.128 / 0.097 vs 0.768 / 0.460).
+    rows = np.arange(len(table["t"]), dtype=np.int32)
+    fresh = {"params": pol.init(jax.random.PRNGKey(3), {k: v[:1] for k, v in frames.items()})["params"],
+             "norm": saved[0]["norm"]}
+    trained, untrained = (tb.chunk_error(pol, v, frames, arrays, table, rows, 0, n=32)
+                          for v in (saved[0], fresh))
+    assert trained["frames"] == 32 and len(trained["bias"]) == len(trained["spread"]) == 7
+    assert max(trained["bias"][:2]) < 0.6 * min(untrained["bias"][:2]), (trained, untrained)
 
 
 def test_random_shift_is_training_only_and_identity_at_zero():

@@ -37,14 +37,25 @@ def _chunks_done(ckpt):
 
 
 def test_ablate_base_rows_come_from_training_starts(run_dir):
-    # The trained base's rows alone (no variant to train): the recipe and its raw weights.
-    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[]")
-    a = json.loads((run_dir / "ablate_base" / "ablation.json").read_text())
-    assert set(a["success"]) == {"recipe", "no_ema"} and a["phases"] == ["grasp", "insert", "rotate"]
+    # The trained base's rows (the recipe and its raw weights) and one variant trained here.
+    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[{name:plain,ema:0.0,shift:0}]")
+    out = run_dir / "ablate_base"
+    a = json.loads((out / "ablation.json").read_text())
+    assert set(a["success"]) == {"recipe", "no_ema", "plain"} and a["phases"] == ["grasp", "insert", "rotate"]
     assert a["split"].startswith("training starts")
     for row in a["success"].values():
         assert all(0.0 <= row[g] <= 1.0 for g in a["phases"]) and len(row["final_loss"]) == 3
-    assert "| no_ema | ema=0.0 |" in (run_dir / "ablate_base" / "ablation.md").read_text()
+    # Each trained row has its sampled-chunk error per phase (the recipe's from train-base).
+    for v in ("recipe", "plain"):
+        assert all(len(a["success"][v]["chunk_error"][g]["bias"]) == 7 for g in a["phases"]), a["success"][v]
+    table = (out / "ablation.md").read_text()
+    assert "| no_ema | ema=0.0 |" in table and "| plain | ema=0.0, shift=0 |" in table
+    # The variant's policies are kept, loadable like train-base's, and are not the base's.
+    for k in (1, 2, 3):
+        mine, base = _leaves(out / "variants" / "plain" / f"phase_{k}" / "params"), _leaves(
+            run_dir / "base" / f"phase_{k}" / "params")
+        assert [n for n, _ in mine] == [n for n, _ in base]
+        assert any(not np.array_equal(x, y) for (_, x), (_, y) in zip(mine, base, strict=True))
 
 
 def test_sigkill_three_times_then_resume_is_bit_identical(run_dir, tmp_path):

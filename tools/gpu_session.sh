@@ -45,7 +45,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -)
   # $OUT files come back only up to 16 MiB each (8 files): the state goes in 15 MB parts.
   rm -f "$OUT"/state.tar.gz.part-*
-  local ex=(--exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw)
+  local ex=(--exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw --exclude=variants)
   # The XLA cache rides along, newest entries first (the programs of the stage a cut call left
   # unfinished), as far as CACHE_BUDGET allows: the seed is carried back beside the 38 MB
   # wheelhouse, and a carry is 64 MiB in all. A fresh machine then skips those compiles.

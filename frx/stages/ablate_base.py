@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from frx import build
+from frx import build, checkpoints
 from frx.sim import state_io
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 from frx.stages import evaluate as ev
@@ -35,12 +35,13 @@ def variant_recipes(base: tb.Recipe, variants: dict) -> dict[str, tb.Recipe]:
 
 def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.Recipe], seed: int,
                     phases: tuple[int, ...]):
-    """{variant: {phase: variables}}, {variant: {phase: final loss}}, training seconds."""
+    """{variant: {phase: variables}}, {variant: {phase: final loss}}, {variant: {phase:
+    sampled-chunk error on its training frames}}, training seconds."""
     arrays = tb.demo_arrays(demos)
     table, rows = tb.frame_table(demos, policies=phases)
     frames = tb.prerender(task, arrays, table["t"], table["ep"])
     shared = lambda r: (r.steps, r.batch, r.lr, r.warmup)  # noqa: E731
-    params, losses, t0 = {}, {}, time.time()
+    params, losses, errors, t0 = {}, {}, {}, time.time()
     P = len(phases)
     for key in dict.fromkeys(shared(r) for r in recipes.values()):
         names = [v for v, r in recipes.items() if shared(r) == key]
@@ -52,7 +53,12 @@ def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.R
         for i, v in enumerate(names):
             params[v] = {k: saved[P * i + j] for j, k in enumerate(phases)}
             losses[v] = {k: metrics[P * i + j]["final_loss"] for j, k in enumerate(phases)}
-    return params, losses, time.time() - t0
+    t_train = time.time() - t0
+    policy = tb.make_policy(flow)
+    for v in recipes:
+        errors[v] = {k: tb.chunk_error(policy, params[v][k], frames, arrays, table, rows[j], k, seed)
+                     for j, k in enumerate(phases)}
+    return params, losses, errors, t_train
 
 
 def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episodes: int,
@@ -67,15 +73,25 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
     rows: dict[str, dict] = {}
     if include_base:
         dirs = {k: run_dir / "base" / f"phase_{k + 1}" for k in phases}
-        base_losses = {k: json.loads((d / "metrics.json").read_text())["final_loss"] for k, d in dirs.items()}
+        base_m = {k: json.loads((d / "metrics.json").read_text()) for k, d in dirs.items()}
+        base_losses = {k: m["final_loss"] for k, m in base_m.items()}
         for which, name in (("params", "recipe"), ("params_raw", "no_ema")):
+            # train-base measured the saved (EMA) weights' chunk error; the raw ones have none.
+            err = ({k: m["chunk_error"] for k, m in base_m.items() if "chunk_error" in m}
+                   if name == "recipe" else {})
             rows[name] = {"params": {k: tb.load_policy(task, flow, d, which)[1] for k, d in dirs.items()},
-                          "overrides": {} if name == "recipe" else {"ema": 0.0}, "losses": base_losses}
+                          "overrides": {} if name == "recipe" else {"ema": 0.0}, "losses": base_losses,
+                          "errors": err}
     recipes = variant_recipes(recipe, variants)
     if recipes:
-        trained, losses, t_train = _train_variants(flow, demos, task, recipes, int(cfg.seed), phases)
+        trained, losses, errors, t_train = _train_variants(flow, demos, task, recipes, int(cfg.seed), phases)
         for v in recipes:
-            rows[v] = {"params": trained[v], "overrides": dict(variants[v] or {}), "losses": losses[v]}
+            rows[v] = {"params": trained[v], "overrides": dict(variants[v] or {}), "losses": losses[v],
+                       "errors": errors[v]}
+            # Kept, so a variant's failures can be looked at without training it again
+            # (`train_base.load_policy(task, flow, out_dir / "variants" / v / "phase_k")`).
+            for k, p in trained[v].items():
+                checkpoints.save(out_dir / "variants" / v / f"phase_{k + 1}" / "params", p)
     else:
         t_train = 0.0
 
@@ -96,6 +112,7 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
         r = ev.evaluate(task, rollout, method, banks, grans, episodes, 1, key_offset=SELECTION_KEY_OFFSET)
         results[v] = {g: r[g][0] for g in grans}
         results[v]["final_loss"] = [row["losses"][k] for k in phases]
+        results[v]["chunk_error"] = {PHASES[k]: row["errors"].get(k) for k in phases}
         print(f"ablate-base {v}: " + ", ".join(f"{g} {100 * results[v][g]:.1f}%" for g in grans), flush=True)
     out = {"episodes": episodes, "split": "training starts (start_*.npz), training-side keys",
            "recipe": dataclasses.asdict(recipe), "phases": [PHASES[k] for k in phases],
@@ -103,14 +120,20 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
            "train_s": t_train, "wall_time_s": time.time() - t0}
     (out_dir / "ablation.json").write_text(json.dumps(out, indent=2))
     cols = " | ".join(g.upper() for g in grans)
-    lines = [f"| variant | overrides of the recipe | {cols} | final losses |",
-             "|---|---|" + "---|" * len(grans) + "---|"]
+    lines = [f"| variant | overrides of the recipe | {cols} | final losses | sampled-chunk bias |",
+             "|---|---|" + "---|" * len(grans) + "---|---|"]
     for v, r in results.items():
-        over = ", ".join(f"{k}={val}" for k, val in rows[v]["overrides"].items()) or "(the trained base)"
+        over = (", ".join(f"{k}={val}" for k, val in rows[v]["overrides"].items())
+                or ("(the trained base)" if v == "recipe" else "(none: the configured recipe)"))
         rates = " | ".join(f"{100 * r[g]:.1f}%" for g in grans)
-        lines.append(f"| {v} | {over} | {rates} | {' / '.join(f'{x:.3f}' for x in r['final_loss'])} |")
+        bias = " / ".join(tb.error_summary(e) if e else "-" for e in r["chunk_error"].values())
+        loss = " / ".join(f"{x:.3f}" for x in r["final_loss"])
+        lines.append(f"| {v} | {over} | {rates} | {loss} | {bias} |")
     (out_dir / "ablation.md").write_text("\n".join(lines) + f"\n\n{episodes} episodes per cell, training "
-                                         "oracle starts and keys.\n")
+                                         "oracle starts and keys. Sampled-chunk bias: RMS error of the "
+                                         "mean of 4 draws against the demo chunk on the policy's own "
+                                         "training frames, per phase, in action units "
+                                         "(`train_base.chunk_error`).\n")
     return out
 
 

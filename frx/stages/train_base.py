@@ -318,6 +318,40 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
     return saved, metrics, raw
 
 
+@functools.cache
+def _draws(policy: FlowPolicy, samples: int):
+    """jit(variables, obs, key) -> [samples, B, H, A]: independent chunk draws per observation."""
+    return jax.jit(lambda v, obs, key: jax.vmap(lambda k: policy.sample_chunk(v, obs, k))(
+        jax.random.split(key, samples)))
+
+
+def chunk_error(policy: FlowPolicy, variables: Any, frames: dict, arrays: dict, table: dict,
+                rows: np.ndarray, phase: int, seed: int = 0, n: int = 256, samples: int = 4) -> dict:
+    """How closely the policy's sampled chunks follow the demonstrations on its own training
+    frames: per action dimension, the `bias` (the mean of `samples` draws against the demo
+    chunk, RMS over frames and chunk steps) and the `spread` (the draws' std, RMS), in action
+    units, over `n` frames drawn from `rows` (`phase` as `chunk_targets` takes it). A policy
+    that fails in closed loop with small values here drifts off the demonstrations' states; one
+    with large values has not fitted them (the jitter and the grip flicker of session 19)."""
+    rng = np.random.default_rng(seed)
+    sel = np.sort(rng.choice(rows, min(n, len(rows)), replace=False))
+    obs = {k: frames[k][sel] for k in ("third", "wrist", "proprio")}
+    t, ep = np.asarray(table["t"])[sel], np.asarray(table["ep"])[sel]
+    acts, mask = chunk_targets(arrays, jp.asarray(t), jp.asarray(ep), policy.horizon, jp.asarray(phase))
+    draws = np.asarray(_draws(policy, samples)(variables, obs, jax.random.PRNGKey(seed)))
+    acts, w = np.asarray(acts), np.asarray(mask)[..., None]
+    rms = lambda x: np.sqrt((x ** 2 * w).sum((0, 1)) / max(w.sum(), 1.0))  # noqa: E731
+    return {"bias": rms(draws.mean(0) - acts).tolist(), "spread": rms(draws.std(0)).tolist(),
+            "frames": int(len(sel)), "samples": samples}
+
+
+def error_summary(err: dict) -> str:
+    """'pos 0.012 rot 0.034 grip 0.300' (RMS over each action group's dims)."""
+    b = np.asarray(err["bias"])
+    groups = (("pos", b[:3]), ("rot", b[3:6]), ("grip", b[6:]))
+    return " ".join(f"{g} {np.sqrt((x ** 2).mean()):.3f}" for g, x in groups)
+
+
 def frame_table(demos: dict[str, np.ndarray], policies=POLICIES) -> tuple[dict, list[np.ndarray]]:
     """The (t, episode) steps any of `policies` trains on, once each, and each policy's rows."""
     masks = [policy_mask(demos, w) for w in policies]
@@ -350,7 +384,10 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
                                       chunk=int(cfg.base.chunk), ckpt=out_dir / "ckpt",
                                       ckpt_every=int(cfg.base.checkpoint_every))
     out = {"frames": int(len(table["t"])), "render_s": t_render, "policies": {}}
+    policy = make_policy(flow)
     for g, (name, params, m) in enumerate(zip(group.names, saved, metrics, strict=True)):
+        m["chunk_error"] = chunk_error(policy, params, frames, arrays, table, rows[g],
+                                       int(group.phase_ids[g]), seed=int(cfg.seed))
         d = out_dir / name
         d.mkdir(parents=True, exist_ok=True)
         checkpoints.save(d / "params", params)
@@ -376,7 +413,7 @@ def stage(job) -> dict:
     m = run(job.task, state_io.load(job.path("demos/demos.npz")), job.cfg, job.out)
     for name, pm in m["policies"].items():
         print(f"train-base {name}: {pm['samples']} samples, {pm['steps']} steps, final loss "
-              f"{pm['final_loss']:.4f}")
+              f"{pm['final_loss']:.4f}, sampled-chunk bias {error_summary(pm['chunk_error'])}")
     print(f"train-base: {m['frames']} demo frames rendered in {m['render_s']:.1f}s, "
           f"{m['wall_time_s']:.1f}s in all")
     return {name: {"final_loss": pm["final_loss"]} for name, pm in m["policies"].items()}
