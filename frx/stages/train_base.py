@@ -332,7 +332,7 @@ def chunk_error(policy: FlowPolicy, variables: Any, frames: dict, arrays: dict, 
     chunk, RMS over frames and chunk steps) and the `spread` (the draws' std, RMS), in action
     units, over `n` frames drawn from `rows` (`phase` as `chunk_targets` takes it). A policy
     that fails in closed loop with small values here drifts off the demonstrations' states; one
-    with large values has not fitted them (the jitter and the grip flicker of session 19)."""
+    with large values has not fitted them (NOTES.md, session 19: chunk jitter, grip flicker)."""
     rng = np.random.default_rng(seed)
     sel = np.sort(rng.choice(rows, min(n, len(rows)), replace=False))
     obs = {k: frames[k][sel] for k in ("third", "wrist", "proprio")}
@@ -386,14 +386,15 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
     out = {"frames": int(len(table["t"])), "render_s": t_render, "policies": {}}
     policy = make_policy(flow)
     for g, (name, params, m) in enumerate(zip(group.names, saved, metrics, strict=True)):
-        m["chunk_error"] = chunk_error(policy, params, frames, arrays, table, rows[g],
-                                       int(group.phase_ids[g]), seed=int(cfg.seed))
         d = out_dir / name
         d.mkdir(parents=True, exist_ok=True)
         checkpoints.save(d / "params", params)
         # The raw (non-EMA) weights too: `ablate-base` measures what the EMA bought from them.
         checkpoints.save(d / "params_raw", {"params": jax.tree.map(lambda x, g=g: x[g], raw),
                                             "norm": params["norm"]})
+        # Measured once the weights are on disk: a failure here loses no training.
+        m["chunk_error"] = chunk_error(policy, params, frames, arrays, table, rows[g],
+                                       int(group.phase_ids[g]), seed=int(cfg.seed))
         curve = m.pop("loss_curve")
         (d / "loss.csv").write_text("step,loss\n" + "".join(f"{s},{v}\n" for s, v in curve))
         (d / "metrics.json").write_text(json.dumps(m, indent=2))
