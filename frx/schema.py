@@ -108,7 +108,10 @@ class Base:
     batch: int = num(MISSING, gt=0, le=MAX_ENVS, doc="samples per step and policy")
     warmup: int = num(500, ge=0, le=10_000_000, doc="linear lr warm-up steps, then cosine decay")
     ema: float = num(0.999, ge=0, lt=1, doc="EMA decay of the saved weights (0: the raw weights)")
-    shift: int = num(4, ge=0, le=64, doc="random-shift augmentation, +-pixels (training only)")
+    # 0 by measurement (NOTES.md, session 20): the third-person camera is fixed, so a random
+    # shift hides the absolute pixel position that locates the handle; GRASP from held-out
+    # starts 67.6 % without it vs 46.9 % with +-4 px (CPU, 256 demos, 256 episodes, paired).
+    shift: int = num(0, ge=0, le=64, doc="random-shift augmentation, +-pixels (training only)")
     normalize: bool = True  # per-dimension action/proprio normalisation from the demos
     chunk: int = num(250, gt=0, le=100_000, doc="steps per compiled chunk (steps round up to whole chunks)")
     checkpoint_every: int = num(8, gt=0, le=100_000, doc="chunks between resumable checkpoints (base/ckpt)")
@@ -124,7 +127,7 @@ class Ablate:
     # Each variant: {name: ..., <base.* key>: value, ...} (a list, so an override replaces it
     # whole: ablate.variants=[] or ablate.variants=[{name:short,steps:3000}]); frx.config
     # checks the keys and their ranges.
-    variants: Any = field(default_factory=lambda: [{"name": "no_shift", "shift": 0},
+    variants: Any = field(default_factory=lambda: [{"name": "shift4", "shift": 4},
                                                    {"name": "no_normalize", "normalize": False}],
                           metadata={"allowed": "a list of {name: ..., base.* key: value, ...}"})
 
