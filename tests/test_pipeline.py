@@ -365,6 +365,31 @@ def test_report(run_dir):
     assert "85.6" in md  # the paper's full-task foresight number sits beside ours
 
 
+def test_publish_base_records_the_rows_with_where_they_were_measured(run_dir, tmp_path):
+    from frx import errors
+    from frx.stages import base_report
+
+    out = tmp_path / "base"
+    s = base_report.write(run_dir, out)
+    ev = json.loads((run_dir / "eval" / "metrics.json").read_text())
+    kept = json.loads((out / "metrics.json").read_text())
+    assert kept["success"] == ev["success"] and kept == json.loads(json.dumps(s))
+    assert kept["device"] == "cpu" and kept["commit"] not in ("", None)
+    assert kept["command"].startswith("frx evaluate --config wrench scale=smoke")
+    pols = kept["train_base"]["policies"]
+    assert set(pols) == {"phase_1", "phase_2", "phase_3", "e2e"}
+    assert all(p["recipe"]["steps"] == p["steps"] and p["final_loss"] > 0 for p in pols.values())
+    assert kept["train_base"]["wall_time_s"] > 0
+    md = (out / "README.md").read_text()
+    grasp = 100 * ev["success"]["base_chained"]["grasp"][0]
+    assert f"| base_chained | {grasp:.1f} ± " in md and "[87.1 ± 1.4]" in md  # ours beside pi0's
+    assert "ablate-base` did not run" in md and not (out / "ablation.md").exists()
+    bare = tmp_path / "bare"
+    shutil.copytree(run_dir / "base", bare / "base")
+    with pytest.raises(errors.Refused, match="eval/metrics.json is missing"):
+        base_report.write(bare, tmp_path / "nothing")
+
+
 # ---- crash safety and provenance (issue 6), on copies of the smoke run above ----------------
 
 def test_changed_config_marks_exactly_the_downstream_stale(run_dir, tmp_path):

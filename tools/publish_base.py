@@ -1,0 +1,26 @@
+"""Write a run's base record to results/base/ (issue 16): eval/metrics.json with device, commit
+and command, each policy's recipe and the train-base time, the ablation table, a README.
+    python tools/publish_base.py RUN_DIR [OUT_DIR=results/base] [--command "frx evaluate ..."]"""
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from frx import errors  # noqa: E402
+from frx.stages import base_report  # noqa: E402
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("out_dir", type=Path, nargs="?", default=Path("results/base"))
+    ap.add_argument("--command", help="the command that measured the rows (default: from the manifest)")
+    a = ap.parse_args()
+    try:
+        s = base_report.write(a.run_dir, a.out_dir, a.command)
+    except errors.Refused as e:
+        sys.exit(f"publish_base: error: {e}")
+    rows = s["success"].get("base_chained", {})
+    cells = ", ".join(f"{g} {100 * v[0]:.1f}%" for g, v in rows.items())
+    print(f"{a.out_dir}/metrics.json: base_chained {cells}")
