@@ -115,6 +115,17 @@ def oracle_banks(job: Job) -> list[str]:
     return held if all(job.path(p).exists() for p in held) else [bank(k) for k in range(2, K + 1)]
 
 
+def ablate_prefix(run_dir: Path) -> str:
+    """The bank prefix of ablate-base's oracle starts: the selection banks (`select_*.npz`)
+    where collect-demos made them (demos.selection > 0), else the training banks (`start_*`)."""
+    sel = all((Path(run_dir) / "demos" / f"select_{p}.npz").exists() for p in PHASES)
+    return "select" if sel else "start"
+
+
+def ablate_banks(job: Job) -> list[str]:
+    return [f"demos/{ablate_prefix(job.run_dir)}_{p}.npz" for p in PHASES]
+
+
 def policy_reward(k: int) -> str:
     """The residual of pi_k in Algorithm 1: foresight where a phase follows k, else constant."""
     return "foresight" if k < K else "constant"
@@ -167,11 +178,11 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           help="report.md (Tables I-III beside the paper's, curves, reliability diagrams, wall times) and "
                "summary.json, from the run directory's artifacts only."),
     Stage("ablate-base", "ablate_base", "frx.stages.ablate_base:stage", tracked=False,
-          reads=lambda job: ["demos/demos.npz", *(bank(k) for k in range(1, K + 1))]
+          reads=lambda job: ["demos/demos.npz", *ablate_banks(job)]
           + [f"base/phase_{k}/params" for k in job.cfg.ablate.phases if job.cfg.ablate.include_base],
           help="Base-recipe variants (ablate.variants) trained side by side, plus the trained base and "
-               "its no-EMA weights, rolled out from the training oracle starts: the table a recipe is "
-               "chosen on."),
+               "its no-EMA weights, rolled out from the selection oracle starts (demos.selection; else "
+               "the training starts): the table a recipe is chosen on."),
     Stage("coupling", "coupling", "frx.stages.coupling:stage", reads=lambda job: [bank(K)], tracked=False,
           help="Coupling study: grasp offset -> insertion, engagement depth -> rotation "
                "(needs collect-demos)."),

@@ -93,6 +93,9 @@ class Demos:
     batch: int = num(MISSING, gt=0, le=MAX_ENVS, doc="episodes per device batch")
     # + expert episodes from disjoint reset keys: evaluate's oracle starts (eval_*.npz)
     heldout: int = num(0, ge=0, le=MAX_ENVS, noun="an integer ")
+    # + expert episodes from a third key stream: ablate-base's starts (select_*.npz), on which
+    # recipes are chosen: states no policy trained on and evaluation never uses
+    selection: int = num(0, ge=0, le=MAX_ENVS, noun="an integer ")
 
 
 @dataclass
@@ -119,7 +122,7 @@ class Base:
 
 @dataclass
 class Ablate:
-    """`frx ablate-base`: recipe variants beside the trained base, from the training starts."""
+    """`frx ablate-base`: recipe variants beside the trained base, from the selection starts."""
 
     episodes: int = num(512, gt=0, le=MAX_ENVS, doc="rollouts per variant and phase")
     phases: list[int] = num([1, 2, 3], ge=1, le=3, doc="the phases whose policies are ablated")

@@ -33,7 +33,8 @@ class Demos:
         self.task = build.make_task(cfg)
         d = cfg.demos
         self.episodes = int(d.episodes)
-        self.keys = collect_demos.episode_keys(int(cfg.seed), self.episodes, int(d.heldout))
+        self.keys = collect_demos.episode_keys(int(cfg.seed), self.episodes, int(d.heldout),
+                                               int(d.selection))
         assert len(self.keys) == int(d.batch)  # one batch: collect-demos ran one program call
         with np.load(run_dir / "demos" / "demos.npz") as z:
             self.rec = {k: z[k] for k in z.files}

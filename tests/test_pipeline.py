@@ -48,14 +48,19 @@ def test_collect_demos(run_dir):
     assert m["heldout"]["episodes"] == 2, m["heldout"]
     recorded = json.loads((out / "manifest.json").read_text())["metrics"]["heldout"]
     assert recorded["episodes"] == 2 and "2000003" in recorded["key_stream"]
+    # Selection episodes from a third key stream give ablate-base starts that are neither.
+    assert m["selection"]["episodes"] == 2 and "4000037" in m["selection"]["key_stream"]
     for name in ("grasp", "insert", "rotate"):
-        with np.load(out / f"start_{name}.npz") as a, np.load(out / f"eval_{name}.npz") as b:
-            train, held = a["data.qpos"], b["data.qpos"]
+        qpos = {}
+        for prefix in ("start", "eval", "select"):
+            with np.load(out / f"{prefix}_{name}.npz") as z:
+                qpos[prefix] = z["data.qpos"]
         if name == "grasp":
-            assert len(held) == 2
-        if len(held):
-            gap = np.abs(held[:, None, :] - train[None, :, :]).max(-1)
-            assert gap.min() > 1e-4, (name, gap.min())
+            assert len(qpos["eval"]) == 2 and len(qpos["select"]) == 2
+        for a, b in (("eval", "start"), ("select", "start"), ("select", "eval")):
+            if len(qpos[a]) and len(qpos[b]):
+                gap = np.abs(qpos[a][:, None, :] - qpos[b][None, :, :]).max(-1)
+                assert gap.min() > 1e-4, (name, a, b, gap.min())
     from frx.stages.evaluate import eval_bank_prefix
 
     assert eval_bank_prefix(run_dir) == "eval"

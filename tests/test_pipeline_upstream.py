@@ -36,13 +36,14 @@ def _chunks_done(ckpt):
         return 0
 
 
-def test_ablate_base_rows_come_from_training_starts(run_dir):
+def test_ablate_base_rows_come_from_the_selection_starts(run_dir):
     # The trained base's rows (the recipe and its raw weights) and one variant trained here.
     _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[{name:plain,ema:0.0,shift:0}]")
     out = run_dir / "ablate_base"
     a = json.loads((out / "ablation.json").read_text())
     assert set(a["success"]) == {"recipe", "no_ema", "plain"} and a["phases"] == ["grasp", "insert", "rotate"]
-    assert a["split"].startswith("training starts")
+    assert a["split"].startswith("selection starts (select_*.npz)")
+    assert "selection starts (`select_*.npz`)" in (out / "ablation.md").read_text()
     for row in a["success"].values():
         assert all(0.0 <= row[g] <= 1.0 for g in a["phases"]) and len(row["final_loss"]) == 3
     # Each trained row has its sampled-chunk error per phase (the recipe's from train-base).

@@ -106,7 +106,7 @@ for s in "$@"; do
              done; done; done; done ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ${DEMO_ARGS:-} ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ;;
-    # ablate: base-recipe variants (ablate.variants) side by side, rolled out from training starts.
+    # ablate: base-recipe variants (ablate.variants) side by side, rolled out from the selection starts.
     ablate) step ablate "${cli[@]}" ablate-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ${ABLATE_ARGS:-} ;;
     # base-rows: issue 16's measurement, the base rows alone from held-out oracle starts.
     base-rows) step base-rows "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" \

@@ -4,7 +4,8 @@ scale_name: paper
 demos:
   episodes: 2560
   heldout: 512     # evaluation's own oracle starts (eval_*.npz), in the same batch
-  batch: 3072
+  selection: 512   # ablate-base's starts (select_*.npz), in the same batch too
+  batch: 3584
 bench:
   batch_sizes: [128, 512, 1024, 2048, 4096, 8192, 16384]
   steps: 50

@@ -4,7 +4,8 @@ scale_name: smoke
 demos:
   episodes: 4
   heldout: 2
-  batch: 6
+  selection: 2
+  batch: 8
 # Shorter phases and tiny frames: the expert still finishes (it took 38 / 47-63 / 61-62 steps
 # on this CPU in session 9, when [80, 60, 60] left every ROTATE unfinished).
 task:

@@ -4,9 +4,13 @@ The configured recipe's row is the trained base itself (`train-base`), and its `
 same run's weights without the EMA (saved beside them), so neither costs a training run. Every
 other variant (the recipe with some base.* fields overridden) trains its three per-phase
 policies; variants that share steps, batch, lr and warm-up train as one group (one program, one
-pass of the GPU over V x 3 x batch samples per step). Each row is rolled out from the
-*training* oracle starts (`start_*.npz`, GRASP from the demonstrations' own resets) with
-training-side keys: recipes are chosen there, never on the evaluation seeds or held-out banks.
+pass of the GPU over V x 3 x batch samples per step). Each row is rolled out with training-side
+keys from the *selection* oracle starts (`select_*.npz`: expert episodes from a key stream that
+neither the demonstrations nor evaluation use) where collect-demos made them (`demos.selection`),
+else from the training starts (`start_*.npz`). Recipes are chosen there, never on the evaluation
+seeds or banks. Starts no policy trained on are what tell a recipe that generalises from one that
+fits its demonstrations: on 256 CPU demos, a +-4 px random shift looked 6 points worse from the
+training starts and was 21 points worse from fresh ones (NOTES.md, session 20).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from frx import build, checkpoints
+from frx.pipeline import ablate_prefix
 from frx.sim import state_io
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 from frx.stages import evaluate as ev
@@ -98,9 +103,10 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
     net = build.residual_net(cfg)
     rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes,
                               float(cfg.compact_share))
+    prefix = ablate_prefix(run_dir)
+    split = {"select": "selection starts", "start": "training starts"}[prefix]
     d = run_dir / "demos"
-    banks = {GRASP: state_io.load(d / "start_grasp.npz"), INSERT: state_io.load(d / "start_insert.npz"),
-             ROTATE: state_io.load(d / "start_rotate.npz")}
+    banks = {phase: state_io.load(d / f"{prefix}_{PHASES[phase]}.npz") for phase in (GRASP, INSERT, ROTATE)}
     grans = [PHASES[k] for k in phases]
     results = {}
     for v, row in rows.items():
@@ -114,7 +120,7 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
         results[v]["final_loss"] = [row["losses"][k] for k in phases]
         results[v]["chunk_error"] = {PHASES[k]: row["errors"].get(k) for k in phases}
         print(f"ablate-base {v}: " + ", ".join(f"{g} {100 * results[v][g]:.1f}%" for g in grans), flush=True)
-    out = {"episodes": episodes, "split": "training starts (start_*.npz), training-side keys",
+    out = {"episodes": episodes, "split": f"{split} ({prefix}_*.npz), training-side keys",
            "recipe": dataclasses.asdict(recipe), "phases": [PHASES[k] for k in phases],
            "overrides": {v: row["overrides"] for v, row in rows.items()}, "success": results,
            "train_s": t_train, "wall_time_s": time.time() - t0}
@@ -129,8 +135,9 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
         bias = " / ".join(tb.error_summary(e) if e else "-" for e in r["chunk_error"].values())
         loss = " / ".join(f"{x:.3f}" for x in r["final_loss"])
         lines.append(f"| {v} | {over} | {rates} | {loss} | {bias} |")
-    (out_dir / "ablation.md").write_text("\n".join(lines) + f"\n\n{episodes} episodes per cell, training "
-                                         "oracle starts and keys. Sampled-chunk bias: RMS error of the "
+    (out_dir / "ablation.md").write_text("\n".join(lines) + f"\n\n{episodes} episodes per cell, {split} "
+                                         f"(`{prefix}_*.npz`), training-side keys. Sampled-chunk bias: "
+                                         "RMS error of the "
                                          "mean of 4 draws against the demo chunk on the policy's own "
                                          "training frames, per phase, in action units "
                                          "(`train_base.chunk_error`).\n")

@@ -86,7 +86,7 @@ def write(run_dir: Path, out_dir: Path, command: str | None = None) -> dict:
         for f in ("ablation.md", "ablation.json"):
             if (ablation / f).exists():
                 shutil.copyfile(ablation / f, out_dir / f)
-        lines += ["", "Recipe ablation (`frx ablate-base`, training starts): [ablation.md](ablation.md)."]
+        lines += ["", "Recipe ablation (`frx ablate-base`, training side): [ablation.md](ablation.md)."]
     else:
         lines += ["", "No recipe ablation in this run (`frx ablate-base` did not run)."]
     manifest.write_text_atomic(out_dir / "README.md", "\n".join(lines) + "\n")

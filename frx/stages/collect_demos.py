@@ -53,29 +53,34 @@ def per_phase_success(final: dict[str, np.ndarray]) -> dict[str, float]:
 
 
 HELDOUT_SEED_OFFSET = 2_000_003  # held-out expert episodes' reset keys: never a training key
+SELECTION_SEED_OFFSET = 4_000_037  # selection episodes' reset keys: neither training nor evaluation
+# The splits in the order their episodes sit in a batch: (name, bank file prefix, key offset).
+SPLITS = (("train", "start", 0), ("heldout", "eval", HELDOUT_SEED_OFFSET),
+          ("selection", "select", SELECTION_SEED_OFFSET))
 
 
-def episode_keys(seed: int, episodes: int, heldout: int) -> jax.Array:
+def episode_keys(seed: int, episodes: int, heldout: int, selection: int = 0) -> jax.Array:
     """Reset keys: `episodes` demonstration episodes, then `heldout` episodes from a disjoint
-    key stream (the evaluation's oracle starts; no stage trains on them)."""
-    train = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    if heldout == 0:
-        return train
-    held = jax.random.split(jax.random.PRNGKey(seed + HELDOUT_SEED_OFFSET), heldout)
-    return jp.concatenate([train, held])
+    key stream (the evaluation's oracle starts; no stage trains on them), then `selection`
+    from a third (the starts recipes are chosen on: neither trained on nor evaluated)."""
+    counts = (episodes, heldout, selection)
+    return jp.concatenate([jax.random.split(jax.random.PRNGKey(seed + off), n)
+                           for (_, _, off), n in zip(SPLITS, counts, strict=True) if n])
 
 
 def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
-        save_demos: bool = True, heldout: int = 0) -> dict:
+        save_demos: bool = True, heldout: int = 0, selection: int = 0) -> dict:
     """Expert episodes in batches of `batch` (demonstrations + the phase start banks), and
     `heldout` more from disjoint reset keys in the same batches, whose boundary states become
-    the evaluation banks `eval_{grasp,insert,rotate}.npz`."""
+    the evaluation banks `eval_{grasp,insert,rotate}.npz`, and `selection` more from a third
+    key stream: the banks `select_*.npz` that ablate-base ranks recipes on."""
     out_dir.mkdir(parents=True, exist_ok=True)
     expert = Expert(task)
     steps = sum(task.config.horizons)
     rollout = expert_rollout(task, expert, steps)
-    total = episodes + heldout
-    all_keys = episode_keys(seed, episodes, heldout)
+    counts = {"train": episodes, "heldout": heldout, "selection": selection}
+    total = episodes + heldout + selection
+    all_keys = episode_keys(seed, episodes, heldout, selection)
     starts, finals, banks1, banks2, recs = [], [], [], [], []
     t0 = time.time()
     n_batches = -(-total // batch)
@@ -91,7 +96,8 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
             recs.append([np.asarray(r) for r in rec])
     cat = lambda xs: {k: np.concatenate([x[k] for x in xs])[:total] for k in xs[0]}  # noqa: E731
     final_all, b1_all, b2_all, starts_all = cat(finals), cat(banks1), cat(banks2), cat(starts)
-    split = {"train": slice(0, episodes), "heldout": slice(episodes, total)}
+    ends = np.cumsum([counts[name] for name, _, _ in SPLITS])
+    split = {name: slice(int(e - counts[name]), int(e)) for (name, _, _), e in zip(SPLITS, ends, strict=True)}
     part = lambda d, s: {k: v[split[s]] for k, v in d.items()}  # noqa: E731
     final = part(final_all, "train")
     # GRASP's start bank is the resets the expert started from, so every phase's residual
@@ -101,8 +107,8 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
     metrics["per_variant"] = {int(v): per_phase_success({k: a[variants == v] for k, a in final.items()})
                               for v in np.unique(variants)}
     metrics["nan_resets"] = int(final["nan_resets"].sum())
-    for s, prefix in (("train", "start"), ("heldout", "eval")):
-        if s == "heldout" and heldout == 0:
+    for s, prefix, _ in SPLITS:
+        if s != "train" and counts[s] == 0:
             continue
         fin = part(final_all, s)
         state_io.save_arrays(out_dir / f"{prefix}_grasp.npz", part(starts_all, s))
@@ -110,9 +116,10 @@ def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
         ok2 = (fin["phase"] >= ROTATE) | fin["success"]
         for name, bank, ok in (("insert", part(b1_all, s), ok1), ("rotate", part(b2_all, s), ok2)):
             state_io.save_arrays(out_dir / f"{prefix}_{name}.npz", {k: v[ok] for k, v in bank.items()})
-    if heldout:
-        metrics["heldout"] = per_phase_success(part(final_all, "heldout"))
-        metrics["heldout"]["key_stream"] = f"PRNGKey(seed + {HELDOUT_SEED_OFFSET})"
+    for s, _, off in SPLITS[1:]:
+        if counts[s]:
+            metrics[s] = per_phase_success(part(final_all, s))
+            metrics[s]["key_stream"] = f"PRNGKey(seed + {off})"
     metrics["wall_time_s"] = time.time() - t0
     if save_demos:
         qpos, qvel, phase, action, done, ctrl = (np.concatenate([r[j] for r in recs], axis=1)[:, :episodes]
@@ -133,7 +140,7 @@ def stage(job) -> dict:
 
     cfg = job.cfg
     metrics = run(job.task, job.out, int(cfg.demos.episodes), int(cfg.demos.batch), int(cfg.seed),
-                  heldout=int(cfg.demos.heldout))
+                  heldout=int(cfg.demos.heldout), selection=int(cfg.demos.selection))
     (job.out / "config.yaml").write_text(to_yaml(cfg))
     print(f"collect-demos -> {job.out}")
     phases = ("grasp", "insert", "rotate", "full")
@@ -141,14 +148,13 @@ def stage(job) -> dict:
     for v, m in metrics["per_variant"].items():
         rates = ", ".join(f"{k} {m[k]:.3f}" for k in phases)
         print(f"  variant {v}: {rates} ({m['episodes']} episodes)")
-    if "heldout" in metrics:
-        h = metrics["heldout"]
-        print(f"  held-out episodes (evaluation's oracle starts): {h['episodes']}, "
-              f"expert full {h['full']:.3f}")
+    for s, what in (("heldout", "evaluation's oracle starts"), ("selection", "ablate-base's starts")):
+        if s in metrics:
+            print(f"  {s} episodes ({what}): {metrics[s]['episodes']}, expert full {metrics[s]['full']:.3f}")
     print(f"  episodes: {metrics['episodes']}  nan resets: {metrics['nan_resets']}"
           f"  wall: {metrics['wall_time_s']:.1f}s")
     out = {k: metrics[k] for k in phases}
-    if "heldout" in metrics:  # the manifest records where evaluation's oracle starts came from
-        out["heldout"] = {"episodes": metrics["heldout"]["episodes"],
-                          "key_stream": metrics["heldout"]["key_stream"], "full": metrics["heldout"]["full"]}
+    for s, _, _ in SPLITS[1:]:  # the manifest records where the non-training starts came from
+        if s in metrics:
+            out[s] = {k: metrics[s][k] for k in ("episodes", "key_stream", "full")}
     return out
