@@ -108,18 +108,24 @@ def _evaluate_reads(job: Job) -> list[str]:
     return BASES + oracle_banks(job) + [p for p in made if job.path(p).exists()]
 
 
+def bank_prefix(run_dir: Path, prefix: str, phases: tuple[str, ...] = PHASES) -> str:
+    """`prefix` where collect-demos made that split's banks (`demos/{prefix}_{phase}.npz`) for
+    every phase in `phases`, else "start" (the training banks)."""
+    d = Path(run_dir) / "demos"
+    return prefix if all((d / f"{prefix}_{p}.npz").exists() for p in phases) else "start"
+
+
 def oracle_banks(job: Job) -> list[str]:
     """The INSERT/ROTATE oracle starts evaluate reads: the held-out expert episodes' banks
     (`eval_*.npz`) where collect-demos made them, else the training banks."""
-    held = [f"demos/eval_{PHASES[k - 1]}.npz" for k in range(2, K + 1)]
-    return held if all(job.path(p).exists() for p in held) else [bank(k) for k in range(2, K + 1)]
+    prefix = bank_prefix(job.run_dir, "eval", PHASES[1:])
+    return [f"demos/{prefix}_{p}.npz" for p in PHASES[1:]]
 
 
 def ablate_prefix(run_dir: Path) -> str:
     """The bank prefix of ablate-base's oracle starts: the selection banks (`select_*.npz`)
     where collect-demos made them (demos.selection > 0), else the training banks (`start_*`)."""
-    sel = all((Path(run_dir) / "demos" / f"select_{p}.npz").exists() for p in PHASES)
-    return "select" if sel else "start"
+    return bank_prefix(run_dir, "select")
 
 
 def ablate_banks(job: Job) -> list[str]:

@@ -10,10 +10,11 @@ import shutil
 from pathlib import Path
 
 from frx import errors, manifest
+from frx.stages.evaluate import GRANULARITIES
 from frx.stages.report import PAPER, _pct
 
 BASE_METHODS = ("base_chained", "base_e2e")
-COLUMNS = ("grasp", "insert", "rotate", "grasp_insert", "insert_rotate", "full")
+COLUMNS = tuple(GRANULARITIES)
 
 
 def _read(path: Path) -> dict:

@@ -297,8 +297,9 @@ def banks_from(run_dir: Path) -> dict[int, Any]:
 
 
 def eval_bank_prefix(run_dir: Path) -> str:
-    d = run_dir / "demos"
-    return "eval" if (d / "eval_insert.npz").exists() and (d / "eval_rotate.npz").exists() else "start"
+    from frx.pipeline import PHASES, bank_prefix
+
+    return bank_prefix(run_dir, "eval", PHASES[1:])
 
 
 def stage(job) -> dict:
