@@ -29,6 +29,17 @@ mkdir -p "$OUT" "$DEV" "$RUN" "$DEV/res"
 if ls "$DEV"/seed/state.tar.gz.part-* > /dev/null 2>&1 && [ ! -f "$RUN/.done-demos" ]; then
   cat "$DEV"/seed/state.tar.gz.part-* | tar -xzf - -C "$DEV" && echo "== seeded run dir from .device/seed ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
 fi
+# The seed leaves demos.npz out (hundreds of MB at paper scale), so a fresh machine seeded after
+# `demos` but before `base` or `ablate` finished would refuse them: collect the demos again there
+# (the same keys give the same episodes and banks; ~3 min at paper scale).
+for s in "$@"; do
+  case $s in base|ablate)
+    if [ -f "$RUN/.done-demos" ] && [ ! -f "$RUN/demos/demos.npz" ] && [ ! -f "$RUN/.done-$s" ]; then
+      rm -f "$RUN/.done-demos" "$RUN/demos/manifest.json"
+      echo "== demos/demos.npz is not in the seed and $s still needs it: demos run again"
+    fi ;;
+  esac
+done
 if [ ! -f "$DEV/site/.ok" ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$DEV/site" \
     wheelhouse/*.whl wheelhouse/*.tar.gz > "$DEV/res/pip.log" 2>&1 || { cat "$DEV/res/pip.log"; exit 1; }
