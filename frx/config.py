@@ -103,7 +103,8 @@ def check_bounds(cfg: DictConfig) -> None:
         _check(bad is None, key, bad or "", value)
 
 
-RECIPE_KEYS = ("steps", "batch", "lr", "warmup", "ema", "shift", "normalize")  # train_base.Recipe
+# train_base.Recipe's fields: the base.* keys an ablate-base variant may override
+RECIPE_KEYS = ("steps", "batch", "lr", "warmup", "ema", "shift", "shift_views", "normalize")
 
 
 def validate(cfg: DictConfig) -> None:

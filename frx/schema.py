@@ -115,6 +115,9 @@ class Base:
     # shift hides the absolute pixel position that locates the handle; GRASP from held-out
     # starts 67.6 % without it vs 46.9 % with +-4 px (CPU, 256 demos, 256 episodes, paired).
     shift: int = num(0, ge=0, le=64, doc="random-shift augmentation, +-pixels (training only)")
+    # The wrist camera moves with the hand, so shifting it alone keeps the third-person view's
+    # absolute positions intact (a variant for ablate-base to measure).
+    shift_views: str = choice("both", ("both", "wrist", "third"), "the views the random shift moves")
     normalize: bool = True  # per-dimension action/proprio normalisation from the demos
     chunk: int = num(250, gt=0, le=100_000, doc="steps per compiled chunk (steps round up to whole chunks)")
     checkpoint_every: int = num(8, gt=0, le=100_000, doc="chunks between resumable checkpoints (base/ckpt)")
@@ -130,8 +133,10 @@ class Ablate:
     # Each variant: {name: ..., <base.* key>: value, ...} (a list, so an override replaces it
     # whole: ablate.variants=[] or ablate.variants=[{name:short,steps:3000}]); frx.config
     # checks the keys and their ranges.
-    variants: Any = field(default_factory=lambda: [{"name": "shift4", "shift": 4},
-                                                   {"name": "no_normalize", "normalize": False}],
+    variants: Any = field(default_factory=lambda: [
+        {"name": "shift4", "shift": 4},
+        {"name": "wrist_shift4", "shift": 4, "shift_views": "wrist"},
+        {"name": "no_normalize", "normalize": False}],
                           metadata={"allowed": "a list of {name: ..., base.* key: value, ...}"})
 
 

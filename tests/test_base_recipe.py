@@ -83,6 +83,13 @@ def test_random_shift_is_training_only_and_identity_at_zero():
     np.testing.assert_array_equal(a, b)
     shifted = dict(obs, third=tb.random_shift(obs["third"], key, jp.asarray(2), 2))
     assert not np.allclose(np.asarray(pol.sample_chunk(params, shifted, key)), a)
+    # shift_views picks the views the shift moves: a wrist-only recipe leaves the fixed
+    # third-person camera's pixels where they are.
+    wrist_only = tb.Recipe(shift=2, shift_views="wrist")
+    assert [wrist_only.view_shift(v) for v in ("third", "wrist")] == [0, 2]
+    assert [tb.Recipe(shift=2).view_shift(v) for v in ("third", "wrist")] == [2, 2]
+    third = jp.asarray(wrist_only.view_shift("third"))
+    np.testing.assert_array_equal(tb.random_shift(img, key, third, 2), img)
 
 
 # The EMA, normalisation and resume tests train one group shape (G = 2, same steps, batch,

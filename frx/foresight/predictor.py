@@ -17,9 +17,7 @@ import jax.numpy as jp
 import numpy as np
 import optax
 
-from frx.policies.encoder import ConvTrunk
-
-VIEWS = ("third", "wrist")
+from frx.policies.encoder import VIEWS, ConvTrunk
 
 
 class ForesightPredictor(nn.Module):

@@ -69,6 +69,9 @@ class ConvTrunk(nn.Module):
         return x
 
 
+VIEWS = ("third", "wrist")  # the two cameras every image policy reads, in this order
+
+
 class BaseEncoder(nn.Module):
     """Both cameras + proprio -> embedding. Views have their own trunks (named for reuse)."""
 
@@ -77,7 +80,7 @@ class BaseEncoder(nn.Module):
     @nn.compact
     def __call__(self, obs):
         parts = []
-        for view in ("third", "wrist"):
+        for view in VIEWS:
             fmap = ConvTrunk(name=f"trunk_{view}")(obs[view])
             parts.append(nn.gelu(nn.Dense(self.features)(fmap.reshape(fmap.shape[0], -1))))
         parts.append(nn.gelu(nn.Dense(64)(obs["proprio"])))

@@ -15,6 +15,7 @@ from frx.stages.report import PAPER, _pct
 
 BASE_METHODS = ("base_chained", "base_e2e")
 COLUMNS = tuple(GRANULARITIES)
+SHOWN_RECIPE = ("lr", "warmup", "ema", "shift", "shift_views", "normalize")  # steps/batch: own column
 
 
 def _read(path: Path) -> dict:
@@ -79,7 +80,7 @@ def write(run_dir: Path, out_dir: Path, command: str | None = None) -> dict:
     lines += ["", "| policy | steps x batch | recipe | final loss |", "|---|---|---|---|"]
     for name, p in tb["policies"].items():
         r = p.get("recipe") or {}
-        recipe = ", ".join(f"{k}={r[k]}" for k in ("lr", "warmup", "ema", "shift", "normalize") if k in r)
+        recipe = ", ".join(f"{k}={r[k]}" for k in SHOWN_RECIPE if k in r)
         loss = "-" if p.get("final_loss") is None else f"{p['final_loss']:.3f}"
         lines.append(f"| {name} | {p.get('steps')} x {p.get('batch')} | {recipe} | {loss} |")
     ablation = run_dir / "ablate_base"

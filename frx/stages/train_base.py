@@ -35,7 +35,7 @@ import optax
 from tqdm import tqdm
 
 from frx import checkpoints
-from frx.policies.encoder import BaseEncoder
+from frx.policies.encoder import VIEWS, BaseEncoder
 from frx.policies.flow import FlowConfig, FlowPolicy, identity_norm
 from frx.sim.wrench_task import EnvState, WrenchTask
 
@@ -54,7 +54,8 @@ def make_policy(flow: FlowConfig) -> FlowPolicy:
 
 @dataclasses.dataclass(frozen=True)
 class Recipe:
-    """One policy's training recipe. `ema`, `shift` and `normalize` may differ inside a group."""
+    """One policy's training recipe. `ema`, `shift(_views)` and `normalize` may differ inside a
+    group."""
 
     steps: int = 3000
     batch: int = 256
@@ -62,12 +63,17 @@ class Recipe:
     warmup: int = 0  # linear learning-rate warm-up steps, then cosine decay to 0
     ema: float = 0.0  # EMA decay of the saved weights (0: the raw weights)
     shift: int = 0  # random-shift augmentation: +-shift pixels (edge-padded crop), training only
+    shift_views: str = "both"  # which views the shift moves: both, wrist or third
     normalize: bool = False  # per-dimension action/proprio normalisation from the data
+
+    def view_shift(self, view: str) -> int:
+        return self.shift if self.shift_views in ("both", view) else 0
 
     @staticmethod
     def from_config(b) -> Recipe:
         return Recipe(steps=int(b.steps), batch=int(b.batch), lr=float(b.lr), warmup=int(b.warmup),
-                      ema=float(b.ema), shift=int(b.shift), normalize=bool(b.normalize))
+                      ema=float(b.ema), shift=int(b.shift), shift_views=str(b.shift_views),
+                      normalize=bool(b.normalize))
 
 
 def policy_mask(demos: dict[str, np.ndarray], which: int | str) -> np.ndarray:
@@ -194,7 +200,7 @@ def _schedule(recipe: Recipe, steps: int):
 @dataclasses.dataclass
 class Group:
     """G policies trained side by side: per-group phase id, sample indices into the frame
-    table, and recipe values that may differ per group (ema, shift, normalize)."""
+    table, and recipe values that may differ per group (ema, shift, shift_views, normalize)."""
 
     names: list[str]
     phase_ids: np.ndarray  # [G] int: 0..2, or -1 for end-to-end
@@ -217,7 +223,8 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
     base = group.recipes[0]
     for r in group.recipes:
         if (r.steps, r.batch, r.lr, r.warmup) != (base.steps, base.batch, base.lr, base.warmup):
-            raise ValueError("a group shares steps, batch, lr and warm-up; ema/shift/normalize may differ")
+            raise ValueError("a group shares steps, batch, lr and warm-up; ema/shift/normalize "
+                             "may differ")
     batch, chunk = base.batch, max(1, min(chunk, base.steps))
     n_chunks = -(-base.steps // chunk)
     steps = n_chunks * chunk  # rounded up to whole compiled chunks
@@ -246,7 +253,7 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(_schedule(base, steps)))
     opt_state = jax.vmap(opt.init)(params)
     ema_decay = jp.asarray([r.ema for r in group.recipes], jp.float32)
-    shifts = jp.asarray([r.shift for r in group.recipes], jp.int32)
+    shifts = {v: jp.asarray([r.view_shift(v) for r in group.recipes], jp.int32) for v in VIEWS}
     state = (params, opt_state, params, jp.zeros((), jp.int32), keys)
     consts = (jp.asarray(rows), jp.asarray(n_rows), jp.asarray(group.phase_ids, jp.int32), norm,
               ema_decay, shifts)
@@ -255,8 +262,8 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
     def loss_one(p, nrm, key, rows_g, n_g, phase_g, shift_g, frames, arrays, tab):
         k_i, k_a, k_b, k_l = jax.random.split(key, 4)
         sel = rows_g[jax.random.randint(k_i, (batch,), 0, n_g)]
-        obs = {"third": random_shift(frames["third"][sel], k_a, shift_g, pad),
-               "wrist": random_shift(frames["wrist"][sel], k_b, shift_g, pad),
+        obs = {"third": random_shift(frames["third"][sel], k_a, shift_g["third"], pad),
+               "wrist": random_shift(frames["wrist"][sel], k_b, shift_g["wrist"], pad),
                "proprio": frames["proprio"][sel]}
         acts, mask = chunk_targets(arrays, tab["t"][sel], tab["ep"][sel], flow.horizon, phase_g)
         return policy.loss({"params": p, "norm": nrm}, obs, acts, mask, k_l)
