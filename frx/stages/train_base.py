@@ -262,9 +262,9 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
     def loss_one(p, nrm, key, rows_g, n_g, phase_g, shift_g, frames, arrays, tab):
         k_i, k_a, k_b, k_l = jax.random.split(key, 4)
         sel = rows_g[jax.random.randint(k_i, (batch,), 0, n_g)]
-        obs = {"third": random_shift(frames["third"][sel], k_a, shift_g["third"], pad),
-               "wrist": random_shift(frames["wrist"][sel], k_b, shift_g["wrist"], pad),
-               "proprio": frames["proprio"][sel]}
+        obs = {v: random_shift(frames[v][sel], k, shift_g[v], pad)
+               for v, k in zip(VIEWS, (k_a, k_b), strict=True)}
+        obs["proprio"] = frames["proprio"][sel]
         acts, mask = chunk_targets(arrays, tab["t"][sel], tab["ep"][sel], flow.horizon, phase_g)
         return policy.loss({"params": p, "norm": nrm}, obs, acts, mask, k_l)
 
