@@ -130,6 +130,10 @@ class Ablate:
     episodes: int = num(512, gt=0, le=MAX_ENVS, doc="rollouts per variant and phase")
     phases: list[int] = num([1, 2, 3], ge=1, le=3, doc="the phases whose policies are ablated")
     include_base: bool = True  # rows of the trained base (recipe) and of its raw weights (no_ema)
+    # The consecutive rows (grasp_insert, insert_rotate, full) the ablated phases cover, from the
+    # same starts: a variant's GRASP successes may be ones INSERT cannot finish from. The
+    # GRASP and INSERT rollouts then run on through the next phases (about twice the steps).
+    chained: bool = False
     # Each variant: {name: ..., <base.* key>: value, ...} (a list, so an override replaces it
     # whole: ablate.variants=[] or ablate.variants=[{name:short,steps:3000}]); frx.config
     # checks the keys and their ranges.

@@ -17,6 +17,7 @@ from smoke_run import leaves as _leaves
 from smoke_run import upstream_copy as _upstream_copy
 
 from frx import checkpoints
+from frx.stages import ablate_base
 
 
 @pytest.fixture(scope="module")
@@ -36,16 +37,34 @@ def _chunks_done(ckpt):
         return 0
 
 
+def test_ablate_rows_a_set_of_phases_measures():
+    assert ablate_base.granularities((0,)) == ["grasp"]
+    assert ablate_base.granularities((0,), chained_rows=True) == ["grasp"]
+    assert ablate_base.granularities((0, 1), chained_rows=True) == ["grasp", "insert", "grasp_insert"]
+    assert ablate_base.granularities((0, 2), chained_rows=True) == ["grasp", "rotate"]  # no span
+    spans = ablate_base.granularities((0, 1, 2), chained_rows=True)[3:]
+    assert spans == ["grasp_insert", "insert_rotate", "full"]
+    # A row without a policy for a phase its granularities run is refused before any rollout.
+    with pytest.raises(ValueError, match=r"no policy for phase\(s\) \[1\]"):
+        ablate_base.rollout_rows(None, None, None, None, {"v": {0: {}}}, ["grasp_insert"], 2)
+
+
 def test_ablate_base_rows_come_from_the_selection_starts(run_dir):
-    # The trained base's rows (the recipe and its raw weights) and one variant trained here.
-    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[{name:plain,ema:0.0,shift:0}]")
+    # The trained base's rows (the recipe and its raw weights) and one variant trained here,
+    # with the consecutive rows (same program: a rollout only runs on through later phases).
+    _frx("ablate-base", f"run_dir={run_dir}", "ablate.variants=[{name:plain,ema:0.0,shift:0}]",
+         "ablate.chained=true")
     out = run_dir / "ablate_base"
     a = json.loads((out / "ablation.json").read_text())
     assert set(a["success"]) == {"recipe", "no_ema", "plain"} and a["phases"] == ["grasp", "insert", "rotate"]
+    assert a["granularities"] == ["grasp", "insert", "rotate", "grasp_insert", "insert_rotate", "full"]
     assert a["split"].startswith("selection starts (select_*.npz)")
     assert "selection starts (`select_*.npz`)" in (out / "ablation.md").read_text()
     for row in a["success"].values():
-        assert all(0.0 <= row[g] <= 1.0 for g in a["phases"]) and len(row["final_loss"]) == 3
+        assert all(0.0 <= row[g] <= 1.0 for g in a["granularities"]) and len(row["final_loss"]) == 3
+        # The chained rows come from the same episodes as the phase they start in: never above it.
+        assert row["full"] <= row["grasp_insert"] <= row["grasp"], row
+        assert row["insert_rotate"] <= row["insert"], row
     # Each trained row has its sampled-chunk error per phase (the recipe's from train-base).
     for v in ("recipe", "plain"):
         assert all(len(a["success"][v]["chunk_error"][g]["bias"]) == 7 for g in a["phases"]), a["success"][v]

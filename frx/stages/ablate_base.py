@@ -66,10 +66,50 @@ def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.R
     return params, losses, errors, t_train
 
 
+def granularities(phases: tuple[int, ...], chained_rows: bool = False) -> list[str]:
+    """The rows a set of ablated phases (0-based) measures: each phase from its own oracle
+    starts, plus, with `chained_rows`, every consecutive row (and `full`) whose phases all have a
+    policy: whether a variant's successes are ones the next phase can finish from."""
+    singles = [PHASES[k] for k in phases]
+    if not chained_rows:
+        return singles
+    spans = [g for g, (a, b) in ev.GRANULARITIES.items() if a < b and set(range(a, b + 1)) <= set(phases)]
+    return singles + spans
+
+
+def rollout_rows(task: WrenchTask, policy, cfg, run_dir: Path, params: dict[str, dict], grans: list[str],
+                 episodes: int) -> dict[str, dict[str, float]]:
+    """{row: {granularity: success}} for rows of per-phase policy params ({phase (0-based):
+    params}), rolled out with training-side keys from ablate-base's oracle starts (the
+    selection banks where collect-demos made them). Every row sees the same starts and keys."""
+    run_phases = {k for g in grans for k in range(ev.GRANULARITIES[g][0], ev.GRANULARITIES[g][1] + 1)}
+    for v, by_phase in params.items():
+        if run_phases - set(by_phase):
+            raise ValueError(f"row {v}: no policy for phase(s) {sorted(run_phases - set(by_phase))} "
+                             f"(0-based) that {grans} run")
+    net = build.residual_net(cfg)
+    rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes,
+                              float(cfg.compact_share))
+    prefix = ablate_prefix(run_dir)
+    d = run_dir / "demos"
+    banks = {phase: state_io.load(d / f"{prefix}_{PHASES[phase]}.npz") for phase in (GRASP, INSERT, ROTATE)}
+    out = {}
+    for v, by_phase in params.items():
+        # Phases no granularity runs get any policy of the right structure: never rolled out.
+        some = next(iter(by_phase.values()))
+        bases = [by_phase.get(k, some) for k in range(3)]
+        method = chained(bases + [bases[0]], None, task, net)
+        r = ev.evaluate(task, rollout, method, banks, grans, episodes, 1, key_offset=SELECTION_KEY_OFFSET)
+        out[v] = {g: r[g][0] for g in grans}
+    return out
+
+
 def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episodes: int,
-        out_dir: Path, phases: tuple[int, ...] = (0, 1, 2), include_base: bool = True) -> dict:
+        out_dir: Path, phases: tuple[int, ...] = (0, 1, 2), include_base: bool = True,
+        chained_rows: bool = False) -> dict:
     """`phases` (0-based) narrows the ablation (a CPU ranking run trains GRASP only);
-    `include_base` adds the trained base's rows (recipe and no_ema) from run_dir/base."""
+    `include_base` adds the trained base's rows (recipe and no_ema) from run_dir/base;
+    `chained_rows` adds the consecutive rows its phases cover (`granularities`)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     flow = build.flow_config(cfg)
@@ -100,28 +140,20 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
     else:
         t_train = 0.0
 
-    net = build.residual_net(cfg)
-    rollout = ev.make_rollout(task, policy, net, float(cfg.residual.alpha), episodes,
-                              float(cfg.compact_share))
     prefix = ablate_prefix(run_dir)
     split = {"select": "selection starts", "start": "training starts"}[prefix]
-    d = run_dir / "demos"
-    banks = {phase: state_io.load(d / f"{prefix}_{PHASES[phase]}.npz") for phase in (GRASP, INSERT, ROTATE)}
-    grans = [PHASES[k] for k in phases]
+    grans = granularities(phases, chained_rows)
+    measured = rollout_rows(task, policy, cfg, run_dir, {v: row["params"] for v, row in rows.items()},
+                            grans, episodes)
     results = {}
     for v, row in rows.items():
-        # Phases outside the ablation get any trained policy of the right structure: their
-        # rollouts are never run (each granularity here is one phase).
-        some = next(iter(row["params"].values()))
-        bases = [row["params"].get(k, some) for k in range(3)]
-        method = chained(bases + [bases[0]], None, task, net)
-        r = ev.evaluate(task, rollout, method, banks, grans, episodes, 1, key_offset=SELECTION_KEY_OFFSET)
-        results[v] = {g: r[g][0] for g in grans}
+        results[v] = dict(measured[v])
         results[v]["final_loss"] = [row["losses"][k] for k in phases]
         results[v]["chunk_error"] = {PHASES[k]: row["errors"].get(k) for k in phases}
         print(f"ablate-base {v}: " + ", ".join(f"{g} {100 * results[v][g]:.1f}%" for g in grans), flush=True)
     out = {"episodes": episodes, "split": f"{split} ({prefix}_*.npz), training-side keys",
            "recipe": dataclasses.asdict(recipe), "phases": [PHASES[k] for k in phases],
+           "granularities": grans,
            "overrides": {v: row["overrides"] for v, row in rows.items()}, "success": results,
            "train_s": t_train, "wall_time_s": time.time() - t0}
     (out_dir / "ablation.json").write_text(json.dumps(out, indent=2))
@@ -153,7 +185,7 @@ def stage(job) -> dict:
                 for v in OmegaConf.to_container(cfg.ablate.variants, resolve=True)}
     out = run(job.task, state_io.load(job.path("demos/demos.npz")), job.run_dir, cfg, variants,
               int(cfg.ablate.episodes), job.out, tuple(int(p) - 1 for p in cfg.ablate.phases),
-              bool(cfg.ablate.include_base))
+              bool(cfg.ablate.include_base), bool(cfg.ablate.chained))
     print((job.out / "ablation.md").read_text())
     print(f"ablate-base: trained in {out['train_s']:.1f}s, {out['wall_time_s']:.1f}s in all")
     return {}
