@@ -50,7 +50,7 @@ def flow_config(cfg: Any):
 
     b = cfg.base
     return FlowConfig(horizon=int(b.horizon), hidden=int(b.hidden), depth=int(b.depth),
-                      steps=int(b.flow_steps), image_head=str(b.image_head))
+                      steps=int(b.flow_steps))
 
 
 def ppo_config(cfg: Any):

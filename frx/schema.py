@@ -106,11 +106,6 @@ class Base:
     hidden: int = num(512, gt=0, le=8192)
     depth: int = num(3, gt=0, le=64)
     flow_steps: int = num(10, gt=0, le=1000)
-    # Inserting needs the slot within 2.5 mm of the bolt axis, where a third-person pixel at
-    # 64 x 64 spans ~9 mm: `keypoints` adds each view's spatial-softmax expected positions
-    # (sub-cell coordinates) to the flattened feature map (NOTES.md, session 22).
-    image_head: str = choice("flatten", ("flatten", "keypoints"),
-                             "image features: the flattened map, or that plus spatial-softmax keypoints")
     lr: float = num(3.0e-4, gt=0, le=1)
     steps: int = num(MISSING, gt=0, le=10_000_000)
     batch: int = num(MISSING, gt=0, le=MAX_ENVS, doc="samples per step and policy")

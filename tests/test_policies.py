@@ -73,33 +73,3 @@ def test_chunks_replan_when_exhausted_and_on_phase_switch():
     np.testing.assert_array_equal(seen[:, 1], [0, 1, 2, 3, 400, 401, 402, 403])
     # Env 0: same until the phase switch at t=6 forces a new chunk mid-way (600, 601).
     np.testing.assert_array_equal(seen[:, 0], [0, 1, 2, 3, 400, 401, 600, 601])
-
-
-def test_spatial_softmax_finds_a_peak_to_within_a_cell():
-    from frx.policies.encoder import spatial_softmax
-
-    grid = np.linspace(-1.0, 1.0, 8)
-    fmap = np.zeros((2, 8, 8, 1), np.float32)
-    fmap[0, 2, 5, 0] = 50.0  # one sharp peak: its cell's centre
-    fmap[1, 6, 3, 0] = fmap[1, 6, 4, 0] = 50.0  # two equal ones: half-way, between cells
-    xy = np.asarray(spatial_softmax(jp.asarray(fmap), jp.asarray(1.0)))
-    np.testing.assert_allclose(xy[0], [grid[5], grid[2]], atol=1e-4)
-    np.testing.assert_allclose(xy[1], [(grid[3] + grid[4]) / 2, grid[6]], atol=1e-4)
-
-
-def test_keypoint_head_keeps_the_trunks_the_residual_and_predictor_reuse():
-    from frx.policies.encoder import BaseEncoder
-
-    obs = {"third": jp.zeros((1, 64, 64, 3), jp.uint8), "wrist": jp.zeros((1, 64, 64, 3), jp.uint8),
-           "proprio": jp.zeros((1, 8))}
-    flat = BaseEncoder().init(jax.random.PRNGKey(0), obs)["params"]
-    kp = BaseEncoder(head="keypoints").init(jax.random.PRNGKey(0), obs)["params"]
-    shapes = lambda t: jax.tree.map(jp.shape, t)  # noqa: E731
-    for v in ("third", "wrist"):
-        assert shapes(kp[f"trunk_{v}"]) == shapes(flat[f"trunk_{v}"])
-        assert kp[f"keypoint_proj_{v}"]["kernel"].shape == (64, 32)
-    # The default head's parameters are what they were (old checkpoints load); the keypoint
-    # head's first Dense per view reads the flattened map plus 2 x 32 coordinates.
-    assert not any(k.startswith("keypoint") for k in flat)
-    assert flat["Dense_0"]["kernel"].shape == (8 * 8 * 64, 256)
-    assert kp["Dense_0"]["kernel"].shape == (8 * 8 * 64 + 64, 256)

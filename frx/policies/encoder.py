@@ -72,36 +72,17 @@ class ConvTrunk(nn.Module):
 VIEWS = ("third", "wrist")  # the two cameras every image policy reads, in this order
 
 
-def spatial_softmax(fmap: jax.Array, temperature: jax.Array) -> jax.Array:
-    """[B, h, w, C] -> [B, 2C]: each channel's softmax-weighted mean (x, y) over the map, in
-    [-1, 1] (Levine et al. 2016): a position finer than one cell of the map."""
-    b, h, w, c = fmap.shape
-    p = jax.nn.softmax(fmap.reshape(b, h * w, c) / temperature, axis=1)
-    ys, xs = jp.meshgrid(jp.linspace(-1.0, 1.0, h), jp.linspace(-1.0, 1.0, w), indexing="ij")
-    return jp.concatenate([p.transpose(0, 2, 1) @ xs.reshape(-1), p.transpose(0, 2, 1) @ ys.reshape(-1)], -1)
-
-
 class BaseEncoder(nn.Module):
-    """Both cameras + proprio -> embedding. Views have their own trunks (named for reuse).
-    `head="keypoints"` adds 32 spatial-softmax keypoints per view (a 1 x 1 projection of the
-    trunk's map, then `spatial_softmax`) beside the flattened map."""
+    """Both cameras + proprio -> embedding. Views have their own trunks (named for reuse)."""
 
     features: int = 256
-    head: str = "flatten"
-    keypoints: int = 32
 
     @nn.compact
     def __call__(self, obs):
         parts = []
         for view in VIEWS:
             fmap = ConvTrunk(name=f"trunk_{view}")(obs[view])
-            x = fmap.reshape(fmap.shape[0], -1)
-            if self.head == "keypoints":
-                logits = nn.Dense(self.keypoints, name=f"keypoint_proj_{view}")(fmap)
-                # Learned softmax temperature, kept positive (softplus(0.5413) = 1 at init).
-                raw = self.param(f"keypoint_temp_{view}", nn.initializers.constant(0.5413), ())
-                x = jp.concatenate([x, spatial_softmax(logits, nn.softplus(raw) + 1e-3)], -1)
-            parts.append(nn.gelu(nn.Dense(self.features)(x)))
+            parts.append(nn.gelu(nn.Dense(self.features)(fmap.reshape(fmap.shape[0], -1))))
         parts.append(nn.gelu(nn.Dense(64)(obs["proprio"])))
         return jp.concatenate(parts, -1)
 

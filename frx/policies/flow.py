@@ -28,7 +28,6 @@ class FlowConfig:
     hidden: int = 512
     depth: int = 3
     steps: int = 10
-    image_head: str = "flatten"  # BaseEncoder's `head`
 
 
 class VelocityNet(nn.Module):

@@ -49,7 +49,7 @@ def policy_name(which: int | str) -> str:
 
 @functools.cache  # one policy object per config: programs built on it are shared across stages
 def make_policy(flow: FlowConfig) -> FlowPolicy:
-    return FlowPolicy(functools.partial(BaseEncoder, head=flow.image_head), flow)
+    return FlowPolicy(BaseEncoder, flow)
 
 
 @dataclasses.dataclass(frozen=True)
