@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,6 +66,15 @@ def test_ablate_base_rows_come_from_the_selection_starts(run_dir):
         # The chained rows come from the same episodes as the phase they start in: never above it.
         assert row["full"] <= row["grasp_insert"] <= row["grasp"], row
         assert row["insert_rotate"] <= row["insert"], row
+    # tools/chained_rows.py on the trained base's per-phase policies rolls out what the recipe
+    # row rolled out: the same starts, keys and rates.
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import chained_rows
+
+    policies = [f"--policy={p}={run_dir}/base/phase_{k}" for k, p in enumerate(a["phases"], 1)]
+    rates = chained_rows.main([str(run_dir), *policies, f"--episodes={a['episodes']}",
+                               "--granularities=" + ",".join(a["granularities"]), "scale=smoke"])
+    assert rates == {g: a["success"]["recipe"][g] for g in a["granularities"]}
     # Each trained row has its sampled-chunk error per phase (the recipe's from train-base).
     for v in ("recipe", "plain"):
         assert all(len(a["success"][v]["chunk_error"][g]["bias"]) == 7 for g in a["phases"]), a["success"][v]

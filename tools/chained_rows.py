@@ -26,7 +26,7 @@ from frx.compiled import use_cpu_compile_flags  # noqa: E402
 PHASES = ("grasp", "insert", "rotate")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict[str, float]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir", type=Path, help="the run whose ablate-base starts (select_*.npz) are used")
     ap.add_argument("--policy", action="append", default=[], metavar="PHASE=DIR", required=True)
@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--granularities", default="grasp,grasp_insert,full,insert_rotate")
     ap.add_argument("--json", type=Path, help="also write the rates here")
     ap.add_argument("overrides", nargs="*", help="config overrides, key=value")
-    a = ap.parse_args()
+    a = ap.parse_intermixed_args(argv)
 
     dirs = {}
     for p in a.policy:
@@ -72,6 +72,7 @@ def main() -> None:
         used = {PHASES[k]: str(d) for k, d in dirs.items()}
         a.json.write_text(json.dumps({"episodes": a.episodes, "policies": used, "success": rates,
                                       "overrides": a.overrides}, indent=2))
+    return rates
 
 
 if __name__ == "__main__":
