@@ -206,20 +206,10 @@ def run_cli(args: list[str]) -> int:
 
 def main() -> None:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    from frx.compiled import use_cpu_compile_flags
+    from frx.compiled import persist_compilations, use_cpu_compile_flags
 
     use_cpu_compile_flags()
-    import jax
-
-    # Persist compilations across stages and runs: each stage re-traces the same MJX programs.
-    # Every compile, however short: a fresh process otherwise compiles its few hundred eager ops
-    # again (a smoke train-base process: 23 s -> 16 s with them read back). FRX_JAX_CACHE=off
-    # turns it off.
-    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR",
-                           os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax")))
-    if cache != "off":
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    persist_compilations()
     try:
         code = run_cli(sys.argv[1:])
     except KeyboardInterrupt:

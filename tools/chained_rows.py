@@ -15,15 +15,14 @@ run_dir= is RUN_DIR. The rates go to stdout and, with --json, to a file.
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from frx.compiled import use_cpu_compile_flags  # noqa: E402
-
-PHASES = ("grasp", "insert", "rotate")
+from frx.compiled import persist_compilations, use_cpu_compile_flags  # noqa: E402
+from frx.config import GRANULARITIES  # noqa: E402
+from frx.pipeline import PHASES  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -44,14 +43,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                      "DIR/params a checkpoint")
         dirs[PHASES.index(name)] = Path(d)
     grans = [g for g in a.granularities.split(",") if g]
+    if not grans or set(grans) - set(GRANULARITIES):
+        sys.exit(f"chained_rows: error: --granularities {a.granularities}: want a list from "
+                 f"{list(GRANULARITIES)}")
 
     use_cpu_compile_flags()
-    import jax
-
-    cache = os.environ.get("FRX_JAX_CACHE", os.path.expanduser("~/.cache/frx-jax"))
-    if cache != "off":
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    persist_compilations()
     from frx import build
     from frx import config as frx_config
     from frx.stages import ablate_base

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from frx import build, checkpoints
-from frx.pipeline import ablate_prefix
+from frx.pipeline import PHASES, ablate_prefix
 from frx.sim import state_io
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
 from frx.stages import evaluate as ev
@@ -31,7 +31,6 @@ from frx.stages import train_base as tb
 from frx.stages.methods import chained
 
 SELECTION_KEY_OFFSET = 3_000_017  # training-side rollout keys (evaluate uses EVAL_SEED_OFFSET)
-PHASES = ("grasp", "insert", "rotate")
 
 
 def variant_recipes(base: tb.Recipe, variants: dict) -> dict[str, tb.Recipe]:
