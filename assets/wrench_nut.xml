@@ -39,8 +39,10 @@
   <worldbody>
     <light name="sun" pos="0.2 -0.2 1.2" dir="-0.2 0.2 -1" directional="true"/>
     <geom name="table" type="plane" size="0 0 0.05" rgba="0.55 0.5 0.45 1" material="table"/>
-    <camera name="third" pos="0.30 -0.25 0.30" fovy="55"
-            xyaxes="0.640 0.768 0 -0.437 0.364 0.823"/>
+    <!-- fovy 46 (was 55), tilted up 1.5 deg, frames the workspace: every reset's holder, bolt and hand start stay
+         in view (measured over demo frames), and a pixel at the bolt spans 7.0 mm, not 8.5. -->
+    <camera name="third" pos="0.30 -0.25 0.30" fovy="46"
+            xyaxes="0.640 0.768 0 -0.4203 0.3500 0.8376"/>
 
     <!-- Static fixtures are mocap bodies so their poses can be randomized per env in mjx.Data. -->
     <body name="holder" mocap="true" pos="0 -0.1 0">
@@ -104,7 +106,12 @@
                 <inertial pos="0 0 0.05" mass="0.3" diaginertia="4e-4 4e-4 4e-4"/>
                 <geom name="palm" type="box" pos="0 0 0.053" size="0.015 0.035 0.008" rgba="0.15 0.15 0.17 1"/>
                 <site name="tcp" pos="0 0 0" size="0.002"/>
-                <camera name="wrist" pos="-0.06 0 0.04" fovy="80" xyaxes="0 -1 0 0.659 0 0.753"/>
+                <!-- Eye-in-hand camera on a bracket 10 cm above the pads, looking down at the
+                     span from the pads to the wrench's open end: the slot and the nut under it
+                     are in view (~2.4 mm a pixel at 64 x 64) when INSERT and ROTATE need them.
+                     A camera behind the fingers saw the slot only through the 12 mm gap between
+                     them, at 3.8 mm a pixel; one ray a pixel means no sub-pixel edges. -->
+                <camera name="wrist" pos="0.04 0 0.10" fovy="70" xyaxes="0 -1 0 0.995 0 0.0995"/>
                 <body name="finger_l" pos="0 0.004 0" gravcomp="1">
                   <joint name="finger_l" class="finger" axis="0 1 0"/>
                   <inertial pos="0 0 0.02" mass="0.03" diaginertia="1e-5 1e-5 1e-5"/>
