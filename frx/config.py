@@ -152,10 +152,21 @@ def validate(cfg: DictConfig) -> None:
                "stay under 2^31 values)", n)
 
 
+SCENE = "scene"  # a stage key that stands for the scene file's bytes, not a config value
+
+
 def select(cfg: DictConfig, keys: list[str]) -> dict:
-    """{key: resolved value} for dotted keys (what a stage's manifest records it was made with)."""
+    """{key: resolved value} for dotted keys (what a stage's manifest records it was made with).
+    The key `scene` gives the fingerprint of the task's scene file (assets/*.xml: geometry and
+    cameras), so editing the scene makes what was made from it stale like a config change."""
     out = {}
     for k in keys:
+        if k == SCENE:
+            from frx import manifest
+            from frx.sim.wrench_task import ASSET
+
+            out[k] = manifest.fingerprint(ASSET)
+            continue
         v = OmegaConf.select(cfg, k)
         out[k] = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
     return out

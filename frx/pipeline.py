@@ -144,9 +144,10 @@ def _label_reads(job: Job) -> list[str]:
 
 
 STAGES: dict[str, Stage] = {s.name: s for s in [
-    Stage("collect-demos", "demos", "frx.stages.collect_demos:stage", ("task", "demos", "seed"),
+    Stage("collect-demos", "demos", "frx.stages.collect_demos:stage", ("task", "demos", "seed", "scene"),
           help="Scripted expert from reset: demonstrations, phase start banks, per-phase success."),
-    Stage("train-base", "base", "frx.stages.train_base:stage", ("task", "camera", "base", "seed"),
+    Stage("train-base", "base", "frx.stages.train_base:stage",
+          ("task", "camera", "base", "seed", "scene"),
           lambda job: ["demos/demos.npz"],
           help="Behaviour-clone the flow-matching base policies: one per phase and one end-to-end."),
     Stage("train-residual", "residual/{reward}/phase_{k}", "frx.stages.train_residual:stage",

@@ -35,3 +35,36 @@ def test_status_marks_downstream_of_a_changed_input_stale(tmp_path):
     r = subprocess.run([sys.executable, "-m", "frx.cli", "status", str(run / "nope")], capture_output=True,
                        text=True)
     assert r.returncode == 2 and r.stderr.strip().startswith("frx: error: run directory")
+
+
+def test_an_edited_scene_file_makes_what_was_made_from_it_stale(tmp_path, monkeypatch):
+    """The scene file (geometry and cameras) is recorded like a config key: editing it makes the
+    demos and the bases stale (and, through their inputs, everything after them), and a manifest
+    written before the scene was recorded is stale too."""
+    from frx import config, pipeline
+    from frx.sim import wrench_task
+
+    scene = tmp_path / "scene.xml"
+    scene.write_bytes(wrench_task.ASSET.read_bytes())
+    monkeypatch.setattr(wrench_task, "ASSET", scene)
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
+    conf = lambda keys: config.select(cfg, keys)  # noqa: E731
+    run = tmp_path / "run"
+    (run / "demos").mkdir(parents=True)
+    (run / "demos" / "demos.npz").write_bytes(b"v1")
+    demos = run / "demos" / "demos.npz"
+    for stage, rel, inputs in (("collect-demos", "demos", []), ("train-base", "base", [demos])):
+        (run / rel).mkdir(exist_ok=True)
+        manifest.write(run / rel, stage, conf(list(pipeline.STAGES[stage].keys)), inputs, {}, 1.0)
+    state = lambda: {r["path"]: (r["state"], r.get("why")) for r in status.rows(run, conf)}  # noqa: E731
+    assert state()["demos"][0] == state()["base"][0] == "done"
+    scene.write_text(scene.read_text().replace('fovy="46"', 'fovy="50"'))
+    now = state()
+    assert now["demos"][0] == now["base"][0] == "stale"
+    assert any(w.startswith("config scene: ") for w in now["base"][1])
+    base_keys = list(pipeline.STAGES["train-base"].keys)
+    # what `frx train-base` checks before skipping: it would train again
+    assert not manifest.is_fresh(run / "base", "train-base", conf(base_keys), [demos])
+    made = conf([k for k in base_keys if k != "scene"])  # a manifest from before the scene was recorded
+    manifest.write(run / "base", "train-base", made, [demos], {}, 1.0)
+    assert state()["base"] == ("stale", ["config scene: not recorded", "input demos is stale"])

@@ -46,7 +46,11 @@ def rows(run_dir: Path, conf=None) -> list[dict]:
                 if up in stale_dirs:
                     why.append(f"input {up} is stale")
             if conf is not None:
-                now = conf(list(m.get("config", {})))
+                made = m.get("config", {})
+                # keys the stage records now that this manifest predates (e.g. `scene`)
+                why += [f"config {k}: not recorded" for k in pipeline.STAGES[node.stage].keys
+                        if k not in made]
+                now = conf(list(made))
                 # A stage's phase and reward come from its command, not from the shared config.
                 if "phase" in now and phase is not None:
                     now["phase"] = phase
