@@ -12,6 +12,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 
 from frx import schema
+from frx.pipeline import SCENE
 
 # Table II's columns; the evaluate stage defines what each one means.
 GRANULARITIES = ("grasp", "insert", "rotate", "grasp_insert", "insert_rotate", "full")
@@ -150,9 +151,6 @@ def validate(cfg: DictConfig) -> None:
         most = MAX_IMAGE_BATCH_VALUES // (h * w * 3)
         _check(n <= most, key, f"<= {most} at camera.height/width={h}x{w} (a batch of images must "
                "stay under 2^31 values)", n)
-
-
-SCENE = "scene"  # a stage key that stands for the scene file's bytes, not a config value
 
 
 def select(cfg: DictConfig, keys: list[str]) -> dict:

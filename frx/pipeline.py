@@ -23,6 +23,9 @@ from frx import errors
 PHASES = ("grasp", "insert", "rotate")  # the task's phases, in order; K = len(PHASES)
 K = len(PHASES)
 BASES = [f"base/phase_{k}/params" for k in range(1, K + 1)] + ["base/e2e/params"]
+# A stage key that stands for the scene file's bytes (geometry and cameras), not a config value:
+# frx.config.select records its fingerprint, so a scene edit makes what was made from it stale.
+SCENE = "scene"
 
 
 def bank(k: int) -> str:
@@ -144,10 +147,10 @@ def _label_reads(job: Job) -> list[str]:
 
 
 STAGES: dict[str, Stage] = {s.name: s for s in [
-    Stage("collect-demos", "demos", "frx.stages.collect_demos:stage", ("task", "demos", "seed", "scene"),
+    Stage("collect-demos", "demos", "frx.stages.collect_demos:stage", ("task", "demos", "seed", SCENE),
           help="Scripted expert from reset: demonstrations, phase start banks, per-phase success."),
     Stage("train-base", "base", "frx.stages.train_base:stage",
-          ("task", "camera", "base", "seed", "scene"),
+          ("task", "camera", "base", "seed", SCENE),
           lambda job: ["demos/demos.npz"],
           help="Behaviour-clone the flow-matching base policies: one per phase and one end-to-end."),
     Stage("train-residual", "residual/{reward}/phase_{k}", "frx.stages.train_residual:stage",
