@@ -37,6 +37,14 @@ if _COMPILE_LOG:
     jax.monitoring.register_event_duration_secs_listener(_log_event)
 
 
+def pytest_terminal_summary(terminalreporter):
+    """The machine, after the results (`-q` drops pytest's header): physics bounds through
+    contact are one CPU's float32 rounding, so a failure report must say which CPU."""
+    from machine import describe
+
+    terminalreporter.write_line(f"machine: {describe()}")
+
+
 def pytest_runtest_setup(item):
     _current["test"] = item.nodeid
 
