@@ -22,5 +22,6 @@ def describe() -> str:
     import jax
     import mujoco
 
+    xla = os.environ.get("XLA_FLAGS", "")
     return (f"{platform.machine()} {cpu} ({isa}, {os.cpu_count()} cores), jax {jax.__version__}, "
-            f"mujoco {mujoco.__version__}")
+            f"mujoco {mujoco.__version__}" + (f", XLA_FLAGS={xla}" if xla else ""))
