@@ -90,10 +90,11 @@ def test_mjx_matches_c_engine_over_100_expert_steps(demos):
             held.append(np.abs((d.qpos[w:w + 3] - d.qpos[h:h + 3]) - (q[w:w + 3] - q[h:h + 3])).max())
         where = (e, machine.describe())
         # From the reset through the approach, the squeeze (8-9 steps of finger-handle contact)
-        # and the lift, float32 MJX tracks float64 C to 0.5 mm: measured <= 0.013 mm (hand and
-        # wrench) over 8 seeds x XLA's AVX-512/AVX2/AVX/SSE4.2 code (NOTES.md, session 26).
-        # This is the bound that catches the C side drifting from MJX's: the ctrl one step late
-        # (10 mm), 9 of 10 substeps (1 mm), the pairs' friction x 0.3 (1.2-4.6 mm before the lift).
+        # and the lift, float32 MJX tracks float64 C to 0.5 mm: measured <= 0.015 mm (hand and
+        # wrench, 40 episodes) on 10 realisations (seeds, and XLA's AVX-512/AVX2/AVX/SSE4.2 code;
+        # NOTES.md, session 26). This is the bound that catches the C side drifting from MJX's:
+        # the ctrl one step late (10 mm), a 10 % shorter timestep (2.1 mm), the pairs' friction
+        # x 0.3 (1.2-4.6 mm before the lift).
         assert 0 < lift[e] < STEPS, (*where, lift[e])
         assert max(hand[:lift[e]] + wrench[:lift[e]]) < 5e-4, (*where, max(hand[:lift[e]] + wrench[:lift[e]]))
         # After the lift the comparison is open loop through chaos: the lifted wrench settles in
@@ -199,8 +200,8 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(demos):
     w, n = task.idx.wrench_qpos, task.idx.nut_qpos
     assert task.for_phase(0).contact_slots == 44 and task.contact_slots == 104
     where = machine.describe()
-    # Bounds measured over 10 seeds x XLA's AVX-512/AVX2/AVX/SSE4.2 code (NOTES.md, session 26)
-    # and set where chaos cannot reach them but a model missing a pair its phase needs does.
+    # Bounds measured on 10 realisations (seeds, and XLA's AVX-512/AVX2/AVX/SSE4.2 code; NOTES.md,
+    # session 26), set where chaos cannot reach them but a model missing a pair its phase needs does.
     # GRASP ends (the wrench lifted clear) on the GRASP model too, within 3 control steps of the
     # full model (measured <= 1) ...
     t_g = _first(_phase_of(g), 1)
