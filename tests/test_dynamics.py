@@ -74,6 +74,7 @@ def test_mjx_matches_c_engine_over_100_expert_steps(demos):
     task, rec = demos.task, demos.rec
     h, w = task.idx.hand_qpos, task.idx.wrench_qpos
     lift = demos.phase_first(1)  # the first step in INSERT: the wrench lifted clear of the holder
+    rotate = demos.phase_first(2)
     for e in range(demos.episodes):
         m, d = task.to_mujoco(_rows(demos.grasp, e))
         np.testing.assert_allclose(d.qpos, rec["qpos"][0, e], atol=1e-6)  # the bank is the reset
@@ -104,8 +105,7 @@ def test_mjx_matches_c_engine_over_100_expert_steps(demos):
         # and the turns part (22 mm, and a wrench dropped 18 cm, on episodes whose MJX rotation
         # failed). Left for every CPU: through the carry and the insertion the C engine keeps the
         # wrench in the hand, where MJX's sits in MJX's (a dropped one falls centimetres).
-        rot = demos.phase_first(2)[e]
-        carry = held[lift[e]:rot if 0 < rot < STEPS else STEPS]
+        carry = held[lift[e]:rotate[e] if 0 < rotate[e] < STEPS else STEPS]
         assert max(carry) < HELD, (*where, max(carry))
 
 
@@ -156,7 +156,7 @@ def _phase_runs(demos):
     layout): the GRASP model from the demos' resets and the INSERT+ROTATE model from their INSERT
     starts, for ENVS episodes that reach ROTATE, successful ones first. One compile covers both
     phase models and the grouped step. Returns the full model's records (states after step t, as the
-    phase-model runs are) beside the phase models' runs."""
+    phase-model runs are) beside the phase models' runs, and which episodes the expert completed."""
     from frx.rl.residual_env import grouped_physics
 
     task = demos.task
@@ -181,8 +181,7 @@ def _phase_runs(demos):
     g, i = (jax.tree.map(lambda x, k=k: x[:, k], st) for k in (0, 1))
     q = np.asarray(q)
     rec = {k: v[1:, eps] for k, v in demos.rec.items() if k in ("qpos", "phase")}  # after step t
-    ctrl = demos.rec["ctrl"][:, eps]
-    return eps, s0, starts, rec["qpos"], rec["phase"], ctrl, g, q[:, 0], i, q[:, 1], ok[eps]
+    return rec["qpos"], rec["phase"], g, q[:, 0], i, q[:, 1], ok[eps]
 
 
 def test_phase_models_keep_the_expert_trajectory_of_their_phase(demos):
@@ -194,7 +193,7 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(demos):
     it into switches a step or two apart, so poses are compared at each model's own switch,
     not at the same step (the C-engine test below proves the models' physics equal)."""
     task = demos.task
-    _, _, _, q_full, ph, _, g, q_g, i, q_i, ok = _phase_runs(demos)
+    q_full, ph, g, q_g, i, q_i, ok = _phase_runs(demos)
     t_ins, t_rot = _first(ph, 1), _first(ph, 2)
     assert min(t_ins) > 0 and min(t_rot) > 0, (t_ins, t_rot)
     w, n = task.idx.wrench_qpos, task.idx.nut_qpos
@@ -222,12 +221,12 @@ def test_phase_models_keep_the_expert_trajectory_of_their_phase(demos):
         rot_i = _first(ph_i, 2)[e]  # model step j follows full step t_ins + 1 + j
         # INSERT completes on the phase model as on the full one, within 20 steps (1 s) of it:
         # the insertion's stick-slip turns the two programs' float32 rounding into a few steps'
-        # difference that depends on the compile and the CPU (-4 to +7 measured), where a model
+        # difference that depends on the compile and the CPU (-9 to +8 measured), where a model
         # missing a pair INSERT needs never completes ...
         assert rot_i >= 0 and t_rot[e] > 0, (e, rot_i, t_rot[e], where)
         assert abs(rot_i + t_ins[e] + 1 - t_rot[e]) <= 20, (e, rot_i + t_ins[e] + 1, t_rot[e], where)
         # ... with the wrench inserted on both (the insertion predicate holds each slot centre
-        # within 2.5 mm of the bolt axis: measured <= 2.0 mm apart) and the nut not yet turned ...
+        # within 2.5 mm of the bolt axis: measured <= 2.34 mm apart) and the nut not yet turned ...
         a, b = q_full[t_rot[e], e], q_i[rot_i, e]
         assert np.abs(a[w:w + 3] - b[w:w + 3]).max() < 5e-3, (e, np.abs(a[w:w + 3] - b[w:w + 3]).max(), where)
         assert abs(a[n] - b[n]) < 1e-2, (e, a[n], b[n], where)
@@ -264,8 +263,8 @@ def test_phase_models_are_the_full_physics_in_the_c_engine(demos):
     reached = [int(e) for e in np.flatnonzero(np.asarray(lift) > 0)]  # start_insert's rows, in order
     for k in (0, 1):
         contact_steps, cut = 0, []
-        for e in reached:
-            start = _rows(demos.insert, reached.index(e)) if k else _rows(demos.grasp, e)
+        for row, e in enumerate(reached):
+            start = _rows(demos.insert, row) if k else _rows(demos.grasp, e)
             (m_f, d_f), (m_p, d_p) = task.to_mujoco(start), task.for_phase(k).to_mujoco(start)
             assert m_p.npair == (11 if k == 0 else 23) and m_f.npair == 26
             kept = [{m_p.pair_geom1[q], m_p.pair_geom2[q]} for q in range(m_p.npair)]
@@ -295,6 +294,6 @@ def test_phase_models_are_the_full_physics_in_the_c_engine(demos):
                 contact_steps += touching
                 assert np.array_equal(d_f.qpos, d_p.qpos) and np.array_equal(d_f.qvel, d_p.qvel), (
                     k, e, t, np.abs(d_f.qpos - d_p.qpos).max(), machine.describe())
-        # Measured with no replay cut: GRASP 37-38 steps of finger contact over the 4 episodes,
-        # INSERT + ROTATE 184-188 of jaw contact (NOTES.md, session 26).
+        # Measured over the 4 episodes on ten realisations: GRASP 36-38 steps of finger contact,
+        # INSERT + ROTATE 137-219 of jaw contact (NOTES.md, session 26).
         assert contact_steps >= (20 if k == 0 else 100), (k, contact_steps, cut, machine.describe())
