@@ -9,7 +9,8 @@
 # expert demos = the expert success measurement), base, ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
 # (the three at once, grouped), backward
-# (Algorithm 1), eval, eval-all, coupling. DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
+# (Algorithm 1), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
+# compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
 # to those stages (EVAL_ARGS to base-rows too). SCALE (default paper) and DEADLINE (seconds for the whole call,
 # default 570) are read from the environment.
 set -uo pipefail
@@ -115,6 +116,14 @@ for s in "$@"; do
                bench.render_only=true bench.policy_batch="$pb" bench.policy_groups="$pg" contacts="$pc" \
                compact_share="$ps" --json "$DEV/res/bench_policy_${pb}_g${pg}_${pc}_s$ps.json" || break 4
              done; done; done; done ;;
+    # determinism: the smoke-scale collection twice on this device, every .npz it writes compared
+    # byte for byte with the first run's md5s (identical on the CPU, NOTES session 25; XLA:GPU may
+    # sum scatters with atomics). A mismatch is reported, not fatal: later steps still run.
+    determinism) step determinism bash -c 'set -e; for i in 1 2; do rm -rf "$0/det$i"
+             python3 -m frx.cli collect-demos scale=smoke run_dir="$0/det$i" > "$0/res/determinism_$i.log" 2>&1; done
+             (cd "$0/det1" && find . -name "*.npz" | sort | xargs md5sum) > "$0/res/determinism.md5"
+             cd "$0/det2" && { md5sum -c "$0/res/determinism.md5" && echo "determinism: bit-identical"; } \
+               || echo "determinism: NOT bit-identical on this device"' "$DEV" ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ${DEMO_ARGS:-} ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ;;
     # ablate: base-recipe variants (ablate.variants) side by side, rolled out from the selection starts.
