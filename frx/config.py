@@ -105,7 +105,8 @@ def check_bounds(cfg: DictConfig) -> None:
 
 
 # train_base.Recipe's fields: the base.* keys an ablate-base variant may override
-RECIPE_KEYS = ("steps", "batch", "lr", "warmup", "ema", "shift", "shift_views", "normalize")
+RECIPE_KEYS = ("steps", "batch", "lr", "warmup", "ema", "shift", "shift_views", "normalize",
+               "lead_weight", "lead_steps")
 
 
 def validate(cfg: DictConfig) -> None:
