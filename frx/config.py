@@ -105,8 +105,7 @@ def check_bounds(cfg: DictConfig) -> None:
 
 
 # train_base.Recipe's fields: the base.* keys an ablate-base variant may override
-RECIPE_KEYS = ("steps", "batch", "lr", "warmup", "ema", "shift", "shift_views", "normalize",
-               "lead_weight", "lead_steps")
+RECIPE_KEYS = ("steps", "batch", "lr", "warmup", "ema", "shift", "shift_views", "normalize")
 
 
 def validate(cfg: DictConfig) -> None:

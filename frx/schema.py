@@ -96,9 +96,6 @@ class Demos:
     # + expert episodes from a third key stream: ablate-base's starts (select_*.npz), on which
     # recipes are chosen: states no policy trained on and evaluation never uses
     selection: int = num(0, ge=0, le=MAX_ENVS, noun="an integer ")
-    # The expert's INSERT turns the jaws to the nut's flats only within this distance (m) of its
-    # hover pose over the nut; 0 turns from INSERT's first step (frx.sim.expert.ExpertConfig)
-    turn_near: float = num(0.0, ge=0.0, le=0.5)
 
 
 @dataclass
@@ -122,11 +119,6 @@ class Base:
     # absolute positions intact (a variant for ablate-base to measure).
     shift_views: str = choice("both", ("both", "wrist", "third"), "the views the random shift moves")
     normalize: bool = True  # per-dimension action/proprio normalisation from the demos
-    # The first `lead_steps` steps of every phase sampled `lead_weight` times as often: the chunk
-    # planned at a phase switch holds the moves that depend most on what the views show (INSERT's
-    # turn to the nut's flats is over within ~5 steps of the expert's INSERT).
-    lead_weight: int = num(1, ge=1, le=1000, doc="sampling weight of each phase's first lead_steps")
-    lead_steps: int = num(10, ge=1, le=10_000)
     chunk: int = num(250, gt=0, le=100_000, doc="steps per compiled chunk (steps round up to whole chunks)")
     checkpoint_every: int = num(8, gt=0, le=100_000, doc="chunks between resumable checkpoints (base/ckpt)")
 

@@ -180,24 +180,3 @@ def test_a_killed_training_resumes_from_its_checkpoint(tmp_path):
     for g in range(2):
         for a, b in zip(jax.tree.leaves(whole[g]), jax.tree.leaves(resumed[g]), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
-
-
-def test_lead_weight_repeats_each_phases_first_steps_only():
-    # Two episodes: ep 0 goes GRASP(2) -> INSERT(3) -> ROTATE(1) and succeeds; ep 1 enters INSERT
-    # at t=3 and never leaves it (not an INSERT demonstration).
-    phase = np.array([[0, 0], [0, 0], [1, 0], [1, 1], [1, 1], [2, 1]])
-    demos = {"phase": phase, "done": np.zeros_like(phase, bool), "success": np.array([True, False])}
-    table, rows = tb.frame_table(demos, policies=(1, tb.E2E))
-    steps = tb.phase_steps(demos, table)
-    by_te = {(int(t), int(e)): int(k) for t, e, k in zip(table["t"], table["ep"], steps, strict=True)}
-    assert by_te == {(0, 0): 0, (1, 0): 1, (2, 0): 0, (3, 0): 1, (4, 0): 2, (5, 0): 0}
-    plain = tb.lead_rows(rows[0], steps, tb.Recipe())
-    np.testing.assert_array_equal(plain, rows[0])  # weight 1: the rows as they were
-    heavy = tb.lead_rows(rows[0], steps, tb.Recipe(lead_weight=3, lead_steps=2))
-    counts = {(int(table["t"][r]), int(table["ep"][r])): int((heavy == r).sum()) for r in np.unique(heavy)}
-    assert counts == {(2, 0): 3, (3, 0): 3, (4, 0): 1}  # INSERT's first two steps, three times
-    # End to end: every phase's start is a lead step (each phase switch re-plans a chunk).
-    e2e = tb.lead_rows(rows[1], steps, tb.Recipe(lead_weight=2, lead_steps=1))
-    twice = [r for r in np.unique(e2e) if (e2e == r).sum() == 2]
-    starts = sorted((int(table["t"][r]), int(table["ep"][r])) for r in twice)
-    assert starts == [(0, 0), (2, 0), (5, 0)]

@@ -29,10 +29,6 @@ class ExpertConfig:
     hover: float = 0.02  # jaw bottom above the nut top before descending
     rotate_rate: float = 0.035  # rad of nut rotation commanded per step
     press: float = 0.0  # extra downward target during ROTATE (m); 0 holds the height
-    # INSERT turns the jaws to the nut's flats only once the hand is this close (m, in xy) to
-    # where it hovers over the nut; 0 turns from INSERT's first step, ~200 mm away, where a
-    # 64 x 64 view hardly shows the nut's orientation that the turn is a function of.
-    turn_near: float = 0.0
     # Perturbations used by the coupling study: the insertion controller can be told to
     # assume the nominal grasp, and the insertion can stop at a chosen engagement depth.
     nominal_grasp: bool = False  # the insertion assumes the wrench sits centred in the hand
@@ -166,11 +162,6 @@ class Expert:
         # Keep hovering height until aligned; never drag sideways while the jaws are low.
         goal = jp.where(~aligned & low, hand_goal(believed_slot[2] + 0.004), goal)
         speed = jp.where(low | aligned, cfg.fine_speed, cfg.max_speed)
-        # Until the hand nears its hover pose (taken with the turn done: a fixed point while the
-        # hand travels and turns, so the test cannot flip back mid-turn), travel without turning.
-        if cfg.turn_near > 0:
-            far = jp.linalg.norm(tcp_pos[:2] - hand_goal(hover_z)[:2]) >= cfg.turn_near
-            goal_hquat = jp.where(far, state.target_quat, goal_hquat)
         return _pose_action(state, goal, goal_hquat, 1.0, speed, cfg)
 
     # -------------------------------------------------------------- ROTATE

@@ -43,7 +43,6 @@ def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.R
     sampled-chunk error on its training frames}}, training seconds."""
     arrays = tb.demo_arrays(demos)
     table, rows = tb.frame_table(demos, policies=phases)
-    in_phase = tb.phase_steps(demos, table)
     frames = tb.prerender(task, arrays, table["t"], table["ep"])
     shared = lambda r: (r.steps, r.batch, r.lr, r.warmup)  # noqa: E731
     params, losses, errors, t0 = {}, {}, {}, time.time()
@@ -52,7 +51,7 @@ def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.R
         names = [v for v, r in recipes.items() if shared(r) == key]
         group = tb.Group([f"{v}/phase_{k + 1}" for v in names for k in phases],
                          np.array([k for _ in names for k in phases]),
-                         [tb.lead_rows(rows[i], in_phase, recipes[v]) for v in names for i in range(P)],
+                         [rows[i] for _ in names for i in range(P)],
                          [recipes[v] for v in names for _ in phases])
         saved, metrics, _ = tb.train_group(flow, arrays, table, frames, group, seed)
         for i, v in enumerate(names):

@@ -12,7 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from frx.sim import state_io
-from frx.sim.expert import Expert, ExpertConfig
+from frx.sim.expert import Expert
 from frx.sim.wrench_task import INSERT, ROTATE, WrenchTask
 
 
@@ -69,14 +69,13 @@ def episode_keys(seed: int, episodes: int, heldout: int, selection: int = 0) -> 
 
 
 def run(task: WrenchTask, out_dir: Path, episodes: int, batch: int, seed: int,
-        save_demos: bool = True, heldout: int = 0, selection: int = 0,
-        expert_config: ExpertConfig | None = None) -> dict:
+        save_demos: bool = True, heldout: int = 0, selection: int = 0) -> dict:
     """Expert episodes in batches of `batch` (demonstrations + the phase start banks), and
     `heldout` more from disjoint reset keys in the same batches, whose boundary states become
     the evaluation banks `eval_{grasp,insert,rotate}.npz`, and `selection` more from a third
     key stream: the banks `select_*.npz` that ablate-base ranks recipes on."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    expert = Expert(task, expert_config)
+    expert = Expert(task)
     steps = sum(task.config.horizons)
     rollout = expert_rollout(task, expert, steps)
     counts = {"train": episodes, "heldout": heldout, "selection": selection}
@@ -141,8 +140,7 @@ def stage(job) -> dict:
 
     cfg = job.cfg
     metrics = run(job.task, job.out, int(cfg.demos.episodes), int(cfg.demos.batch), int(cfg.seed),
-                  heldout=int(cfg.demos.heldout), selection=int(cfg.demos.selection),
-                  expert_config=ExpertConfig(turn_near=float(cfg.demos.turn_near)))
+                  heldout=int(cfg.demos.heldout), selection=int(cfg.demos.selection))
     (job.out / "config.yaml").write_text(to_yaml(cfg))
     print(f"collect-demos -> {job.out}")
     phases = ("grasp", "insert", "rotate", "full")

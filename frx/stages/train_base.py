@@ -65,8 +65,6 @@ class Recipe:
     shift: int = 0  # random-shift augmentation: +-shift pixels (edge-padded crop), training only
     shift_views: str = "both"  # which views the shift moves: both, wrist or third
     normalize: bool = False  # per-dimension action/proprio normalisation from the data
-    lead_weight: int = 1  # each phase's first `lead_steps` steps sampled this many times as often
-    lead_steps: int = 10
 
     def view_shift(self, view: str) -> int:
         return self.shift if self.shift_views in ("both", view) else 0
@@ -75,8 +73,7 @@ class Recipe:
     def from_config(b) -> Recipe:
         return Recipe(steps=int(b.steps), batch=int(b.batch), lr=float(b.lr), warmup=int(b.warmup),
                       ema=float(b.ema), shift=int(b.shift), shift_views=str(b.shift_views),
-                      normalize=bool(b.normalize), lead_weight=int(b.lead_weight),
-                      lead_steps=int(b.lead_steps))
+                      normalize=bool(b.normalize))
 
 
 def policy_mask(demos: dict[str, np.ndarray], which: int | str) -> np.ndarray:
@@ -243,7 +240,6 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
     norms = []
     for g, r in enumerate(group.rows):
         if group.recipes[g].normalize:
-            r = np.unique(r)  # the data's statistics, not the (lead-weighted) draws'
             acts = np.asarray(arrays["action"])[t_tab[r], ep_tab[r]].clip(-1, 1)
             norms.append(norm_stats(acts, np.asarray(frames["proprio"])[r]))
         else:
@@ -374,25 +370,6 @@ def frame_table(demos: dict[str, np.ndarray], policies=POLICIES) -> tuple[dict, 
     return {"t": t_idx.astype(np.int32), "ep": ep_idx.astype(np.int32)}, rows
 
 
-def phase_steps(demos: dict[str, np.ndarray], table: dict) -> np.ndarray:
-    """[N] int: for each frame-table row, the steps its episode has spent in its current phase."""
-    phase = demos["phase"]
-    T, E = phase.shape
-    began = np.zeros((T, E), np.int64)  # the step at which the current phase was entered
-    for t in range(1, T):
-        began[t] = np.where(phase[t] != phase[t - 1], t, began[t - 1])
-    return (table["t"] - began[table["t"], table["ep"]]).astype(np.int32)
-
-
-def lead_rows(rows: np.ndarray, steps_in_phase: np.ndarray, recipe: Recipe) -> np.ndarray:
-    """A policy's sample rows with those in the first `lead_steps` of a phase repeated, so that a
-    uniform draw over the result takes them `lead_weight` times as often."""
-    if recipe.lead_weight <= 1:
-        return rows
-    lead = rows[steps_in_phase[rows] < recipe.lead_steps]
-    return np.concatenate([rows, np.tile(lead, recipe.lead_weight - 1)])
-
-
 def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> dict:
     """All four base policies (phases 1-3 and end-to-end) as one group; each saved under
     out_dir/<name>/ (params = EMA weights + normalisation, params_raw = the weights without
@@ -407,10 +384,8 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
     frames = prerender(task, arrays, table["t"], table["ep"])
     jax.block_until_ready(frames)
     t_render = time.time() - t0
-    in_phase = phase_steps(demos, table)
     group = Group(names=[policy_name(w) for w in POLICIES],
-                  phase_ids=np.array([-1 if w == E2E else w for w in POLICIES]),
-                  rows=[lead_rows(r, in_phase, recipe) for r in rows],
+                  phase_ids=np.array([-1 if w == E2E else w for w in POLICIES]), rows=rows,
                   recipes=[recipe] * len(POLICIES))
     saved, metrics, raw = train_group(flow, arrays, table, frames, group, int(cfg.seed),
                                       chunk=int(cfg.base.chunk), ckpt=out_dir / "ckpt",
