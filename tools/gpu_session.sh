@@ -9,7 +9,7 @@
 # expert demos = the expert success measurement), base, ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
 # (the three at once, grouped), backward
-# (Algorithm 1), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
+# (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
 # compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
 # to those stages (EVAL_ARGS to base-rows too). SCALE (default paper) and DEADLINE (seconds for the whole call,
 # default 570) are read from the environment.
@@ -128,6 +128,15 @@ for s in "$@"; do
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ;;
     # ablate: base-recipe variants (ablate.variants) side by side, rolled out from the selection starts.
     ablate) step ablate "${cli[@]}" ablate-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ${ABLATE_ARGS:-} ;;
+    # ablate-res: INSERT's policy at ABLATE_RES x ABLATE_RES (default 128) from the same demos and
+    # selection starts, the configured recipe: pairs with ablate's `recipe` INSERT row at 64 x 64.
+    # At GRASP's end (where INSERT's turn is planned) the nut's yaw moves 3 pixels of the 64 x 64
+    # third view and 14 at 128 (tools/nut_yaw_pixels.py; NOTES session 30). Its own run dir
+    # inside the run dir (demos linked), so ablate's table is kept and the result is packed.
+    ablate-res) r=${ABLATE_RES:-128}; mkdir -p "$RUN/res$r"; ln -sfn ../demos "$RUN/res$r/demos"
+          step ablate-res "${cli[@]}" ablate-base scale=$SCALE run_dir="$RUN/res$r" camera.height="$r" \
+             camera.width="$r" "ablate.phases=[2]" ablate.include_base=false "ablate.variants=[{name:res$r}]" \
+             ${BASE_ARGS:-} ;;
     # base-rows: issue 16's measurement, the base rows alone from held-out oracle starts.
     base-rows) step base-rows "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" \
              "eval.granularities=${BASE_ROWS:-[grasp,insert,rotate,full]}" ${EVAL_ARGS:-} ;;
