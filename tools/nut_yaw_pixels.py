@@ -27,11 +27,11 @@ from frx.compiled import persist_compilations, use_cpu_compile_flags  # noqa: E4
 
 use_cpu_compile_flags()
 persist_compilations()
-import jax  # noqa: E402
 import jax.numpy as jp  # noqa: E402
 
 from frx import build  # noqa: E402
 from frx import config as frx_config  # noqa: E402
+from frx.sim import state_io  # noqa: E402
 from frx.stages import train_base as tb  # noqa: E402
 
 TURNS_DEG = (5, 10, 15, 30)
@@ -40,24 +40,21 @@ THRESHOLD = 8  # of 255: well above the renderer's own determinism (it is bit-ex
 
 
 def load_episodes(run_dir: Path, episodes: int) -> dict:
-    d = np.load(run_dir / "demos" / "demos.npz")
+    """The first `episodes` demos (time-major arrays are [T, E, ...], the rest [E, ...])."""
+    d = state_io.load(run_dir / "demos" / "demos.npz")
     T = d["qpos"].shape[0]
-    return {k: (d[k][:, :episodes] if d[k].ndim > 1 and d[k].shape[0] == T else d[k][:episodes])
-            for k in d.files}
+    return {k: (v[:, :episodes] if v.ndim > 1 and v.shape[0] == T else v[:episodes]) for k, v in d.items()}
 
 
 def changed_pixels(task, arrays: dict, t: np.ndarray) -> dict:
     """{view: [len(TURNS_DEG), E] pixels changed by each turn of the nut, against no turn}."""
-    E = len(t)
-    template = jax.jit(jax.vmap(task.fresh))(jax.random.split(jax.random.PRNGKey(0), E))
-    render = jax.jit(tb.render_batch, static_argnums=0)
+    ep = np.arange(len(t), dtype=np.int32)
     qpos = np.asarray(arrays["qpos"])
     views = []
     for turn in (0, *TURNS_DEG):
         q = qpos.copy()
-        q[t, np.arange(E), task.idx.nut_qpos] += np.radians(turn)
-        obs = render(task, template, {**arrays, "qpos": jp.asarray(q)}, jp.asarray(t, jp.int32),
-                     jp.arange(E, dtype=jp.int32))
+        q[t, ep, task.idx.nut_qpos] += np.radians(turn)
+        obs = tb.prerender(task, {**arrays, "qpos": jp.asarray(q)}, t.astype(np.int32), ep)
         views.append({v: np.asarray(obs[v]).astype(np.int16) for v in ("third", "wrist")})
     return {v: np.stack([(np.abs(views[j][v] - views[0][v]).max(-1) > THRESHOLD).sum((1, 2))
                          for j in range(1, len(views))]) for v in ("third", "wrist")}
