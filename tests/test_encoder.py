@@ -83,3 +83,20 @@ def test_cpu_training_loop_runs_no_convolution_op():
     hlo = jax.jit(lambda p: jax.lax.scan(step, p, None, length=2)[0]).lower(params).compile().as_text()
     assert jax.default_backend() == "cpu"
     assert " convolution(" not in hlo and "dot(" in hlo
+
+
+def test_frx_conv_impl_sets_what_auto_means(monkeypatch):
+    """FRX_CONV_IMPL forces the form "auto" compiles to (tools/bench_train_base.py times both on
+    one backend); a misspelt value is an error, not a silent default."""
+    obs = {"third": jp.zeros((2, 16, 16, 3), jp.uint8), "wrist": jp.zeros((2, 16, 16, 3), jp.uint8),
+           "proprio": jp.zeros((2, 8))}
+    enc = BaseEncoder(features=8)
+    params = enc.init(jax.random.PRNGKey(0), obs)
+    hlo = lambda: jax.jit(enc.apply).lower(params, obs).compile().as_text()  # noqa: E731
+    monkeypatch.setenv("FRX_CONV_IMPL", "conv")
+    assert " convolution(" in hlo()
+    monkeypatch.setenv("FRX_CONV_IMPL", "matmul")
+    assert " convolution(" not in hlo()
+    monkeypatch.setenv("FRX_CONV_IMPL", "cudnn")
+    with pytest.raises(ValueError, match="FRX_CONV_IMPL"):
+        hlo()

@@ -4,7 +4,7 @@
 # its limit still brings back what finished). Steps already done in this machine's run dir (a
 # warm machine keeps the ignored .device/ folder between calls) are skipped.
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
-# Steps: bench (4096 envs + bounds), bench-phases (full vs per-phase contact models), phase-parity
+# Steps: bench (4096 envs + bounds), bench-train (train-base step: conv vs matmul form), bench-phases (full vs per-phase contact models), phase-parity
 # (expert per-phase success, full vs phase models, MJX), bench-sizes, bench-dense, demos (paper-scale
 # expert demos = the expert success measurement), base, ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
@@ -92,6 +92,11 @@ for s in "$@"; do
     # Each bench program compiles for ~50 s on an H100: keep the list short.
     bench) step bench "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[4096]" bench.bounds_batch=4096 \
              --json "$DEV/res/bench.json" ;;
+    # bench-train: one train-base step of the four-policy group on synthetic frames, cuDNN's
+    # convolution vs the im2col matmul form, grouped (G = 4) and alone (tools/bench_train_base.py;
+    # ~2 min). At 3a6b21a train-base ran 7.6 s per 250-step chunk on an H200 (NOTES session 31).
+    bench-train) step bench-train python3 tools/bench_train_base.py --impls conv,matmul --groups 4,1 \
+             --out "$DEV/res/bench_train_base.jsonl" ${TRAIN_BENCH_ARGS:-} ;;
     bench-sizes) step bench-sizes "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[1024,16384]" \
              --json "$DEV/res/bench_sizes.json" ;;
     # bench-phases: the full task's env and each phase's training env (GRASP; INSERT+ROTATE share

@@ -3,6 +3,7 @@ with the base policy (behaviour cloning) and then frozen for the residual and th
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -29,6 +30,16 @@ def conv_as_matmul(x: jax.Array, kernel: jax.Array, stride: int = 2) -> jax.Arra
     return jp.concatenate(cols, -1) @ kernel.reshape(kh * kw * cin, cout)
 
 
+def default_impl() -> str:
+    """What Conv3x3's impl="auto" resolves to: FRX_CONV_IMPL if set, else matmul on the CPU."""
+    forced = os.environ.get("FRX_CONV_IMPL", "auto")
+    if forced not in ("auto", "conv", "matmul"):
+        raise ValueError(f"FRX_CONV_IMPL={forced!r}: expected auto, conv or matmul")
+    if forced != "auto":
+        return forced
+    return "matmul" if jax.default_backend() == "cpu" else "conv"
+
+
 class Conv3x3(nn.Module):
     """3 x 3, stride 2, SAME convolution with nn.Conv's parameters (names, shapes, init).
 
@@ -36,7 +47,10 @@ class Conv3x3(nn.Module):
     sits inside a loop (jax-ml/jax#12868): a train-base chunk (`lax.scan`) ran 11x slower per
     step than the same step jitted alone, 2.3 s per 32-sample step at 64 x 64 (NOTES.md,
     session 18). The CPU therefore computes the same sum as slices + a matmul; other backends
-    keep the convolution (cuDNN). `impl` forces either ("matmul" / "conv") for tests."""
+    keep the convolution (cuDNN). `impl` forces either ("matmul" / "conv") for tests; the
+    FRX_CONV_IMPL environment variable sets what "auto" means (read when a program is traced),
+    so `tools/bench_train_base.py` can time both forms on one backend without a config key
+    (the two compute the same sum, so results and run-directory freshness do not depend on it)."""
 
     features: int
     impl: str = "auto"
@@ -45,7 +59,7 @@ class Conv3x3(nn.Module):
     def __call__(self, x):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        impl = self.impl if self.impl != "auto" else ("matmul" if jax.default_backend() == "cpu" else "conv")
+        impl = self.impl if self.impl != "auto" else default_impl()
         if impl == "matmul":
             y = conv_as_matmul(x, kernel)
         else:
