@@ -61,3 +61,6 @@ wheelhouse:
 	  absl-py etils glfw pyopengl trimesh tqdm ml-collections jaxopt tensorboardX
 	# omegaconf==2.3.0 pins antlr4 4.9.*, which PyPI has as an sdist only (pure Python).
 	$(PY) -m pip download -q --no-deps --no-binary=:all: -d wheelhouse antlr4-python3-runtime==4.9.3
+	# Without MuJoCo's viewer/Filament parts and MJX's test models (38.6 -> ~14 MB): a device call
+	# carries 64 MiB, wheelhouse and run-directory seed together (tools/slim_wheels.py).
+	$(PY) tools/slim_wheels.py wheelhouse

@@ -59,12 +59,14 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   rm -f "$OUT"/state.tar.gz.part-*
   local ex=(--exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw --exclude=variants)
   # The XLA cache rides along, newest entries first (the programs of the stage a cut call left
-  # unfinished), as far as CACHE_BUDGET allows: the seed is carried back beside the 38 MB
-  # wheelhouse, and a carry is 64 MiB in all. A fresh machine then skips those compiles.
+  # unfinished), as far as CACHE_BUDGET allows: the seed is carried back beside the ~14 MB
+  # wheelhouse (`make wheelhouse` slims MuJoCo's wheels), and a carry is 64 MiB in all. A fresh
+  # machine then skips those compiles. The state itself always ships: at paper scale it is
+  # ~49 MB (four base policies), which leaves the cache no room.
   local state_b; state_b=$(cd "$DEV" && tar -czf - "${ex[@]}" run | wc -c)
   (cd "$DEV" && ls -t jaxcache 2>/dev/null | grep -- '-cache$' | while read -r f; do
      printf '%s\t%s\n' "$(stat -c %s "jaxcache/$f")" "$f"; done) > "$DEV/res/jaxcache_entries.tsv"
-  awk -F'\t' -v left=$(( ${CACHE_BUDGET:-24000000} - state_b )) '{ if ($1 <= left) { left -= $1; print "jaxcache/" $2 } }' \
+  awk -F'\t' -v left=$(( ${CACHE_BUDGET:-50000000} - state_b )) '{ if ($1 <= left) { left -= $1; print "jaxcache/" $2 } }' \
     "$DEV/res/jaxcache_entries.tsv" > "$DEV/res/jaxcache_shipped.txt"
   awk -F'\t' '{ n++; b += $1 } END { printf "jaxcache: %d entries, %d bytes; state %s bytes; shipped ", n, b, '"$state_b"' }' \
     "$DEV/res/jaxcache_entries.tsv" > "$DEV/res/jaxcache.txt"

@@ -107,6 +107,13 @@ class TaskConfig:
     """Everything that defines the task. Frozen so no two tasks share a mutable default."""
 
     substeps: int = 10  # physics steps per 20 Hz control step (5 ms physics)
+    # The gripper command is open/close, as a parallel gripper's driver takes it: > 0 squeezes
+    # with the full finger force, else opens. A behaviour-cloned policy's command near the
+    # switch is graded (flow-matching samples around the expert's +-1), and the force-controlled
+    # fingers then squeeze too weakly to hold the handle (NOTES.md, session 31: GRASP 61.7 ->
+    # 74.2 % for the same paper-scale base and starts). The expert commands +-1, so its episodes
+    # are the same either way. False: the force follows the command (the pre-session-31 task).
+    binary_gripper: bool = True
     horizons: tuple[int, int, int] = (160, 200, 200)
     # Size variants: nut across-flats (m). Jaw-to-flat clearance is `clearance` in total (< 2 mm).
     across_flats: tuple[float, ...] = (0.016, 0.018, 0.020, 0.022, 0.024)
@@ -412,6 +419,8 @@ class WrenchTask:
         tcp_pos = data.qpos[h:h + 3]
         target_pos, target_quat, grip = robot.apply_action(
             state.target_pos, state.target_quat, tcp_pos, action)
+        if cfg.binary_gripper:
+            grip = jp.where(grip > 0, 1.0, -1.0)  # proprio's gripper flag (> 0) is unchanged
         ctrl = robot.joint_targets(target_pos, target_quat, data.qpos[h + 3:h + 6], grip)
         data = data.replace(ctrl=ctrl)
 
