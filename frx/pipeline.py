@@ -180,7 +180,8 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           + ([f"base/phase_{job.k + 1}/params"] if job.cfg.foresight.init == "base" else []),
           phases="boundaries",
           help="The foresight predictor of boundary k -> k+1 from terminal images and their labels."),
-    Stage("evaluate", "eval", "frx.stages.evaluate:stage", ("task", "camera", "eval", "residual.alpha", "gripper"),
+    Stage("evaluate", "eval", "frx.stages.evaluate:stage",
+          ("task", "camera", "eval", "residual.alpha", "gripper"),
           _evaluate_reads,
           help="Success of each method at every granularity (E episodes x S seeds, mean +- std), and the "
                "predictors' mean score on each method's GRASP and INSERT terminal states."),

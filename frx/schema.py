@@ -228,7 +228,8 @@ class Config:
     # parallel gripper's driver takes it; continuous = finger force proportional to the command.
     # Top-level, not under `task`: the expert commands +-1, so its demos and the bases cloned
     # from them are the same either way, and only the stages that roll policies out record it.
-    gripper: str = choice("binary", ("binary", "continuous"), "gripper command: open/close or force-proportional")
+    gripper: str = choice("binary", ("binary", "continuous"),
+                          "gripper command: open/close or force-proportional")
     # Per-env work only some envs need in a step (the base re-planning its chunk, with the
     # third-person view only it reads; restarts from a bank; terminal images for the predictor)
     # runs for this share of a batch at a time, gathered, in as many turns as it takes (one in
