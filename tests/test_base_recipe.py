@@ -4,6 +4,7 @@ weights it saves and loads are the EMA ones."""
 import jax
 import jax.numpy as jp
 import numpy as np
+import pytest
 
 from frx import checkpoints
 from frx.policies.flow import FlowConfig
@@ -174,9 +175,12 @@ def test_a_killed_training_resumes_from_its_checkpoint(tmp_path):
         _train(arrays, table, frames, ckpt=ckpt, ckpt_every=2, on_chunk=kill_after_two)
     except Killed:
         pass
-    assert checkpoints.load_meta(ckpt)["chunks_done"] == 2
+    meta = checkpoints.load_meta(ckpt)
+    assert meta["chunks_done"] == 2 and meta["elapsed_s"] > 0
     resumed, metrics, _ = _train(arrays, table, frames, ckpt=ckpt, ckpt_every=2)
     assert [s for s, _ in metrics[0]["loss_curve"]] == [10, 20, 30, 40]
+    # The time the killed call spent up to its checkpoint is carried into the resumed run's.
+    assert metrics[0]["resumed_elapsed_s"] == pytest.approx(meta["elapsed_s"])
     for g in range(2):
         for a, b in zip(jax.tree.leaves(whole[g]), jax.tree.leaves(resumed[g]), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)

@@ -385,6 +385,9 @@ def test_publish_base_records_the_rows_with_where_they_were_measured(run_dir, tm
     assert set(pols) == {"phase_1", "phase_2", "phase_3", "e2e"}
     assert all(p["recipe"]["steps"] == p["steps"] and p["final_loss"] > 0 for p in pols.values())
     assert kept["train_base"]["wall_time_s"] > 0
+    # Not resumed: the total across calls is this call's own time.
+    assert kept["train_base"]["resumed_elapsed_s"] == 0
+    assert kept["train_base"]["wall_time_total_s"] > 0
     md = (out / "README.md").read_text()
     grasp = 100 * ev["success"]["base_chained"]["grasp"][0]
     assert f"| base_chained | {grasp:.1f} ± " in md and "[87.1 ± 1.4]" in md  # ours beside pi0's

@@ -48,6 +48,8 @@ if [ ! -f "$DEV/site/.ok" ]; then
 fi
 export PYTHONPATH=$DEV/site:$PWD PYTHONUNBUFFERED=1
 export FRX_JAX_CACHE=$DEV/jaxcache JAX_COMPILATION_CACHE_DIR=$DEV/jaxcache
+# The encoders' convolution form a bench-train step chose for this run dir (unless set already).
+if [ -z "${FRX_CONV_IMPL:-}" ] && [ -f "$RUN/conv_impl.txt" ]; then export FRX_CONV_IMPL=$(cat "$RUN/conv_impl.txt"); fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$DEV/res/gpu.txt"
 echo "${FRX_COMMIT:-unknown}" > "$DEV/res/commit.txt"
 frx() { python3 -m frx.cli "$@" 2>&1 | grep -v -i warp; }
@@ -97,8 +99,16 @@ for s in "$@"; do
     # bench-train: one train-base step of the four-policy group on synthetic frames, cuDNN's
     # convolution vs the im2col matmul form, grouped (G = 4) and alone (tools/bench_train_base.py;
     # ~2 min). At 3a6b21a train-base ran 7.6 s per 250-step chunk on an H200 (NOTES session 31).
+    # The faster form (G = 4, the group train-base runs) is then used by every later step of
+    # this run dir (run/conv_impl.txt rides home in the seed; both forms compute the same sum).
     bench-train) step bench-train python3 tools/bench_train_base.py --impls conv,matmul --groups 4,1 \
-             --out "$DEV/res/bench_train_base.jsonl" ${TRAIN_BENCH_ARGS:-} ;;
+             --out "$DEV/res/bench_train_base.jsonl" ${TRAIN_BENCH_ARGS:-}; rc=$?
+          if [ "$rc" -eq 0 ] && [ -f "$DEV/res/bench_train_base.jsonl" ]; then
+            python3 -c "import json; r=[json.loads(l) for l in open('$DEV/res/bench_train_base.jsonl')]; \
+print(min((x for x in r if x['groups'] == 4), key=lambda x: x['ms_per_step'])['impl'])" > "$RUN/conv_impl.txt" \
+              && export FRX_CONV_IMPL=$(cat "$RUN/conv_impl.txt") && echo "== conv form: $FRX_CONV_IMPL" && pack
+          fi
+          [ "$rc" -eq 0 ] ;;
     bench-sizes) step bench-sizes "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[1024,16384]" \
              --json "$DEV/res/bench_sizes.json" ;;
     # bench-phases: the full task's env and each phase's training env (GRASP; INSERT+ROTATE share

@@ -50,6 +50,9 @@ def summarize(run_dir: Path, command: str | None = None) -> dict:
             "train_base": {"device": base_man.get("device", "unknown"),
                            "commit": base_man.get("code", "unknown"),
                            "wall_time_s": base_man.get("wall_time_s"), "render_s": base.get("render_s"),
+                           # across the calls a resumed train-base took (absent before session 31)
+                           "wall_time_total_s": base.get("wall_time_total_s"),
+                           "resumed_elapsed_s": base.get("resumed_elapsed_s"),
                            "policies": policies}}
 
 
@@ -73,9 +76,15 @@ def write(run_dir: Path, out_dir: Path, command: str | None = None) -> dict:
                  for c in COLUMNS]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     tb = s["train_base"]
-    wall = tb["wall_time_s"]
-    if wall is not None:
-        lines += ["", f"`frx train-base`: {wall:.0f} s on {tb['device']} (commit {tb['commit']}), "
+    wall, total = tb["wall_time_s"], tb.get("wall_time_total_s")
+    if total is not None and tb.get("resumed_elapsed_s"):
+        lines += ["", f"`frx train-base`: {total:.0f} s on {tb['device']} (commit {tb['commit']}) "
+                  f"across calls resumed from its checkpoint ({wall:.0f} s in the last), compile and "
+                  "frame rendering included; chunks a cut call redid are not counted."]
+    elif wall is not None:
+        # Before session 31 a resumed run recorded its last call only.
+        note = "" if total is not None else " (its last call only, if it was resumed)"
+        lines += ["", f"`frx train-base`: {wall:.0f} s on {tb['device']} (commit {tb['commit']}){note}, "
                   "compile and frame rendering included."]
     lines += ["", "| policy | steps x batch | recipe | final loss |", "|---|---|---|---|"]
     for name, p in tb["policies"].items():

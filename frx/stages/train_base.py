@@ -210,14 +210,17 @@ class Group:
 
 def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group: Group, seed: int,
                 chunk: int = 250, on_chunk=None, ckpt: Path | None = None,
-                ckpt_every: int = 8) -> tuple[list[Any], list[dict], Any]:
+                ckpt_every: int = 8, clock: float | None = None) -> tuple[list[Any], list[dict], Any]:
     """Train the group's policies; returns each policy's saved variables (EMA weights + its
     normalisation), its metrics, and the raw final weights ([G, ...]). `table` = {"t", "ep"}:
     [N] of the frame rows; `frames` = prerender's output for them (or any images + proprio).
 
     With `ckpt`, the whole training state is saved there every `ckpt_every` chunks, and a run
     with the same group, recipes and seed resumes from it (a call killed at a device time limit
-    loses at most `ckpt_every` chunks)."""
+    loses at most `ckpt_every` chunks). `clock`: when the caller's run began (default: now); a
+    checkpoint records the time spent since then plus what the run it resumed had recorded, so
+    a policy's `wall_time_total_s` is the training's wall time across calls (the chunks a cut call
+    did after its last checkpoint are not in it: they are done again)."""
     policy = make_policy(flow)
     G = len(group.names)
     base = group.recipes[0]
@@ -290,7 +293,8 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
 
         return jax.lax.scan(body, state, None, length=chunk)
 
-    losses, t0, start = [], time.time(), 0
+    losses, t0, start, prior = [], time.time(), 0, 0.0
+    clock = t0 if clock is None else clock
     # What a checkpoint must match to be resumed: the same group trained the same way.
     ident = {"names": group.names, "recipes": [dataclasses.asdict(r) for r in group.recipes],
              "rows": [int(n) for n in n_rows], "seed": seed, "chunk": chunk, "steps": steps,
@@ -300,6 +304,7 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
         state = checkpoints.load_state(ckpt, state)
         start = int(meta["chunks_done"])
         losses = [(s_, np.asarray(v, np.float32)) for s_, v in meta["losses"]]
+        prior = float(meta.get("elapsed_s", 0.0))
         print(f"train-base: resumed from {ckpt} at step {start * chunk} of {steps}", flush=True)
     bar = tqdm(range(start, n_chunks), desc=f"train-base {'+'.join(group.names)}", unit=f"x{chunk} steps")
     for c in bar:
@@ -309,7 +314,8 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
         bar.set_postfix(loss=" ".join(f"{v:.3f}" for v in lc[-1]))
         if ckpt is not None and ((c + 1) % ckpt_every == 0 and c + 1 < n_chunks):
             checkpoints.save_state(ckpt, state, {"ident": ident, "chunks_done": c + 1,
-                                                 "losses": [(s_, v.tolist()) for s_, v in losses]})
+                                                 "losses": [(s_, v.tolist()) for s_, v in losses],
+                                                 "elapsed_s": prior + time.time() - clock})
         if on_chunk is not None:  # after the chunk (and its checkpoint) is done
             on_chunk(c, time.time() - t0)
     wall = time.time() - t0
@@ -321,6 +327,7 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
         metrics.append({"policy": name, "steps": steps, "batch": batch, "samples": int(n_rows[g]),
                         "recipe": dataclasses.asdict(group.recipes[g]),
                         "final_loss": float(losses[-1][1][g]), "wall_time_s": wall, "group_size": G,
+                        "resumed_elapsed_s": prior,
                         "loss_curve": [(s, float(v[g])) for s, v in losses]})
     return saved, metrics, raw
 
@@ -389,7 +396,7 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
                   recipes=[recipe] * len(POLICIES))
     saved, metrics, raw = train_group(flow, arrays, table, frames, group, int(cfg.seed),
                                       chunk=int(cfg.base.chunk), ckpt=out_dir / "ckpt",
-                                      ckpt_every=int(cfg.base.checkpoint_every))
+                                      ckpt_every=int(cfg.base.checkpoint_every), clock=t0)
     out = {"frames": int(len(table["t"])), "render_s": t_render, "policies": {}}
     policy = make_policy(flow)
     for g, (name, params, m) in enumerate(zip(group.names, saved, metrics, strict=True)):
@@ -407,6 +414,9 @@ def run(task: WrenchTask, demos: dict[str, np.ndarray], cfg, out_dir: Path) -> d
         (d / "metrics.json").write_text(json.dumps(m, indent=2))
         out["policies"][name] = m
     out["wall_time_s"] = time.time() - t0
+    # Across the calls a resumed run took (what each kept; 0 resumed: this call's time).
+    out["resumed_elapsed_s"] = metrics[0]["resumed_elapsed_s"]
+    out["wall_time_total_s"] = out["wall_time_s"] + out["resumed_elapsed_s"]
     (out_dir / "metrics.json").write_text(json.dumps(out, indent=2))
     shutil.rmtree(out_dir / "ckpt", ignore_errors=True)  # the policies are saved: nothing to resume
     return out
