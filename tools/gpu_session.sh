@@ -27,8 +27,33 @@ mkdir -p "$OUT" "$DEV" "$RUN" "$DEV/res"
 # state.tar.gz.part-a, -b, ... Those parts carried back in .device/seed/ seed a fresh machine's
 # run dir, so the finished stages (demos' start banks, bases, residual params) need not run again;
 # the XLA cache entries that fit CACHE_BUDGET come with them (see pack).
-if ls "$DEV"/seed/state.tar.gz.part-* > /dev/null 2>&1 && [ ! -f "$RUN/.done-demos" ]; then
-  cat "$DEV"/seed/state.tar.gz.part-* | tar -xzf - -C "$DEV" && echo "== seeded run dir from .device/seed ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
+if [ ! -f "$DEV/site/.ok" ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$DEV/site" \
+    wheelhouse/*.whl wheelhouse/*.tar.gz > "$DEV/res/pip.log" 2>&1 || { cat "$DEV/res/pip.log"; exit 1; }
+  touch "$DEV/site/.ok"
+fi
+# The parts may come in two calls: a carry is 64 MiB, and the wheelhouse (first call on a fresh
+# machine) plus a big seed can exceed it. Carry the first parts (with state.parts, the list
+# pack writes) as .device/seed beside the wheelhouse, the rest as .device/seed2 in the next call
+# (an ignored path a call does not carry stays on a warm machine). A seed with parts missing
+# stops the call before any step, so nothing runs on a half-restored run dir.
+seed_parts() {  # the listed parts in order, from seed/ or seed2/, or nothing if one is missing
+  local list=$1 name size f out=()
+  while read -r name size; do
+    f=$(ls "$DEV/seed/$name" "$DEV/seed2/$name" 2>/dev/null | head -1)
+    if [ -z "$f" ] || [ "$(stat -c %s "$f")" != "$size" ]; then echo "missing $name"; return 1; fi
+    out+=("$f")
+  done < "$list"
+  printf '%s\n' "${out[@]}"
+}
+if [ ! -f "$RUN/.done-demos" ]; then
+  list=$(ls "$DEV"/seed/state.parts "$DEV"/seed2/state.parts 2>/dev/null | head -1)
+  if [ -n "$list" ]; then
+    parts=$(seed_parts "$list") || { echo "== seed incomplete ($parts of $(wc -l < "$list") listed in state.parts): carry the rest as .device/seed2"; exit 3; }
+    cat $parts | tar -xzf - -C "$DEV" && echo "== seeded run dir from $(echo $parts | wc -w) parts ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
+  elif ls "$DEV"/seed/state.tar.gz.part-* > /dev/null 2>&1; then  # a seed packed before state.parts
+    cat "$DEV"/seed/state.tar.gz.part-* | tar -xzf - -C "$DEV" && echo "== seeded run dir from .device/seed ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
+  fi
 fi
 # The seed leaves demos.npz out (hundreds of MB at paper scale), so a fresh machine seeded after
 # `demos` but before `base` or `ablate` finished would refuse them: collect the demos again there
@@ -41,11 +66,6 @@ for s in "$@"; do
     fi ;;
   esac
 done
-if [ ! -f "$DEV/site/.ok" ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$DEV/site" \
-    wheelhouse/*.whl wheelhouse/*.tar.gz > "$DEV/res/pip.log" 2>&1 || { cat "$DEV/res/pip.log"; exit 1; }
-  touch "$DEV/site/.ok"
-fi
 export PYTHONPATH=$DEV/site:$PWD PYTHONUNBUFFERED=1
 export FRX_JAX_CACHE=$DEV/jaxcache JAX_COMPILATION_CACHE_DIR=$DEV/jaxcache
 # The encoders' convolution form a bench-train step chose for this run dir (unless set already).
@@ -58,7 +78,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$DEV" && find res run \( -name '*.json' -o -name '*.csv' -o -name '*.md' -o -name '*.png' \
   -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -)
   # $OUT files come back only up to 16 MiB each (8 files): the state goes in 15 MB parts.
-  rm -f "$OUT"/state.tar.gz.part-*
+  rm -f "$OUT"/state.tar.gz.part-* "$OUT/state.parts"
   local ex=(--exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw --exclude=variants)
   # The XLA cache rides along, newest entries first (the programs of the stage a cut call left
   # unfinished), as far as CACHE_BUDGET allows: the seed is carried back beside the ~14 MB
@@ -74,7 +94,8 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
     "$DEV/res/jaxcache_entries.tsv" > "$DEV/res/jaxcache.txt"
   wc -l < "$DEV/res/jaxcache_shipped.txt" >> "$DEV/res/jaxcache.txt"
   (cd "$DEV" && tar -czf - "${ex[@]}" run -T res/jaxcache_shipped.txt \
-    | split -b 15000000 -a 1 - "$OUT/state.tar.gz.part-"); }
+    | split -b 15000000 -a 1 - "$OUT/state.tar.gz.part-")
+  (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
@@ -99,13 +120,13 @@ for s in "$@"; do
     # bench-train: one train-base step of the four-policy group on synthetic frames, cuDNN's
     # convolution vs the im2col matmul form, grouped (G = 4) and alone (tools/bench_train_base.py;
     # ~2 min). At 3a6b21a train-base ran 7.6 s per 250-step chunk on an H200 (NOTES session 31).
-    # The faster form (G = 4, the group train-base runs) is then used by every later step of
+    # The faster form (at the largest G timed: 4, the group train-base runs) is then used by every later step of
     # this run dir (run/conv_impl.txt rides home in the seed; both forms compute the same sum).
     bench-train) step bench-train python3 tools/bench_train_base.py --impls conv,matmul --groups 4,1 \
              --out "$DEV/res/bench_train_base.jsonl" ${TRAIN_BENCH_ARGS:-}; rc=$?
           if [ "$rc" -eq 0 ] && [ -f "$DEV/res/bench_train_base.jsonl" ]; then
             python3 -c "import json; r=[json.loads(l) for l in open('$DEV/res/bench_train_base.jsonl')]; \
-print(min((x for x in r if x['groups'] == 4), key=lambda x: x['ms_per_step'])['impl'])" > "$RUN/conv_impl.txt" \
+g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key=lambda x: x['ms_per_step'])['impl'])" > "$RUN/conv_impl.txt" \
               && export FRX_CONV_IMPL=$(cat "$RUN/conv_impl.txt") && echo "== conv form: $FRX_CONV_IMPL" && pack
           fi
           [ "$rc" -eq 0 ] ;;
