@@ -18,9 +18,31 @@ from pathlib import Path
 NAME = "manifest.json"
 
 
-def fingerprint(path: Path) -> str:
-    """sha256 of a file, or of a directory's files (names and bytes, in sorted order)."""
+STAND_IN = ".fingerprint"  # suffix of a left-out file's recorded fingerprint (see stand_in)
+
+
+def stand_in(path: Path) -> Path:
+    """Where a file left out of a copied run directory keeps its fingerprint: a run dir brought
+    home from a GPU machine leaves the demo dataset out (hundreds of MB), and with
+    `demos/demos.npz.fingerprint` beside it the stages made from it (the bases) stay up to date.
+    A stage that must read the file itself still refuses (frx.pipeline.execute)."""
     path = Path(path)
+    return path.with_name(path.name + STAND_IN)
+
+
+def record_stand_in(path: Path) -> Path:
+    """Write `path`'s fingerprint beside it (before the file is left out of a copy)."""
+    out = stand_in(path)
+    write_text_atomic(out, fingerprint(path) + "\n")
+    return out
+
+
+def fingerprint(path: Path) -> str:
+    """sha256 of a file, or of a directory's files (names and bytes, in sorted order); a file
+    that is absent but left its fingerprint beside it (stand_in) has that one."""
+    path = Path(path)
+    if not path.exists() and stand_in(path).is_file():
+        return stand_in(path).read_text().strip()
     h = hashlib.sha256()
     files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
     for f in files:

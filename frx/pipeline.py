@@ -297,7 +297,7 @@ def need(path: Path, run_dir: Path) -> None:
         raise errors.Refused(f"run directory {run_dir} does not exist; run `frx collect-demos "
                              f"run_dir={run_dir}` first, or point run_dir= at an existing run")
     rel = owner(path, run_dir)
-    if not path.exists():
+    if not path.exists() and not manifest.stand_in(path).is_file():
         maker = command_for(rel) if rel else "the stage that makes it"
         raise errors.Refused(f"{path} is missing; run `frx {maker} run_dir={run_dir}` first")
     if rel is None:
@@ -346,6 +346,14 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
         pending.append(job)
     if not pending:
         return
+    for job in pending:  # a stage about to run reads its inputs: a fingerprint alone will not do
+        for p in job.inputs:
+            if not p.exists():
+                rel = owner(p, job.run_dir)
+                maker = command_for(rel) if rel else "the stage that makes it"
+                raise errors.Refused(f"{p} was left out of this run directory (only its fingerprint, "
+                                     f"{manifest.stand_in(p).name}, is here) and `frx {stage.name}` must "
+                                     f"read it: re-make it with `frx {maker} --force run_dir={job.run_dir}`")
     run = stage.function()
     fresh_staging_caches()
     metrics = run(pending) if stage.grouped else [run(job) for job in pending]

@@ -68,3 +68,34 @@ def test_an_edited_scene_file_makes_what_was_made_from_it_stale(tmp_path, monkey
     made = conf([k for k in base_keys if k != "scene"])  # a manifest from before the scene was recorded
     manifest.write(run / "base", "train-base", made, [demos], {}, 1.0)
     assert state()["base"] == ("stale", ["config scene: not recorded", "input demos is stale"])
+
+
+def test_a_left_out_demo_dataset_keeps_the_bases_up_to_date_by_its_fingerprint(tmp_path):
+    """A run dir brought home without demos.npz (tools/gpu_session.sh's seed) but with its
+    recorded fingerprint beside it: the bases made from it stay done, a re-made dataset still
+    makes them stale, and a stage that must read the file refuses with the command to re-make it."""
+    import pytest
+
+    from frx import config, errors, pipeline
+
+    run = tmp_path / "run"
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={run}"])
+    conf = lambda keys: config.select(cfg, keys)  # noqa: E731
+    (run / "demos").mkdir(parents=True)
+    demos = run / "demos" / "demos.npz"
+    demos.write_bytes(b"v1")
+    for stage, rel, inputs in (("collect-demos", "demos", []), ("train-base", "base", [demos])):
+        (run / rel).mkdir(exist_ok=True)
+        manifest.write(run / rel, stage, conf(list(pipeline.STAGES[stage].keys)), inputs, {}, 1.0)
+    state = lambda: {r["path"]: (r["state"], r.get("why")) for r in status.rows(run, conf)}  # noqa: E731
+    manifest.record_stand_in(demos)
+    demos.unlink()
+    assert state()["base"][0] == "done"
+    assert manifest.fingerprint(demos) == manifest.stand_in(demos).read_text().strip()
+    manifest.stand_in(demos).unlink()  # without it, a missing dataset is a changed input
+    assert state()["base"][0] == "stale"
+    demos.write_bytes(b"v1")
+    manifest.record_stand_in(demos)
+    demos.unlink()
+    with pytest.raises(errors.Refused, match=r"left out of this run directory.*collect-demos --force"):
+        pipeline.execute(pipeline.STAGES["train-base"], [cfg], force=True)

@@ -80,6 +80,12 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   # $OUT files come back only up to 16 MiB each (8 files): the state goes in 15 MB parts.
   rm -f "$OUT"/state.tar.gz.part-* "$OUT/state.parts"
   local ex=(--exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw --exclude=variants)
+  # demos.npz stays behind, its fingerprint comes home beside it (frx.manifest.stand_in): the
+  # bases made from it stay up to date in a seeded run dir (frx status, backward, reproduce).
+  local npz="$RUN/demos/demos.npz"
+  if [ -f "$npz" ] && [ ! "$npz.fingerprint" -nt "$npz" ]; then
+    python3 -c "import sys; from frx.manifest import record_stand_in; record_stand_in(sys.argv[1])" "$npz"
+  fi
   # The XLA cache rides along, newest entries first (the programs of the stage a cut call left
   # unfinished), as far as CACHE_BUDGET allows: the seed is carried back beside the ~14 MB
   # wheelhouse (`make wheelhouse` slims MuJoCo's wheels), and a carry is 64 MiB in all. A fresh
