@@ -51,7 +51,7 @@ def flow_config(cfg: Any):
 
     b = cfg.base
     return FlowConfig(horizon=int(b.horizon), hidden=int(b.hidden), depth=int(b.depth),
-                      steps=int(b.flow_steps))
+                      steps=int(b.flow_steps), noise=float(cfg.sampling.noise))
 
 
 def ppo_config(cfg: Any):

@@ -62,6 +62,20 @@ class Camera:
 
 
 @dataclass
+class Sampling:
+    """How the base's flow draws an action chunk when a policy is rolled out (training never
+    samples). Its own section, not under `base`: the bases do not depend on it, so changing it
+    re-makes only what rolls them out (train-residual, terminals, labels, evaluate)."""
+
+    # 0 by measurement (NOTES.md, session 31): the paper-scale base from 128 selection starts,
+    # training-side keys, binary gripper: GRASP 92.2 % at 0, 89.1 % at 0.5, 77.3 % at 1; INSERT
+    # 22.7 vs 20.3 %, ROTATE 87.5 vs 89.8 % (0 vs 1). With 0 the rollouts are deterministic given
+    # their starts, so label-rollouts' k_rep repeats of a state agree (kappa is 0 or k_rep).
+    noise: float = num(0.0, ge=0, le=4, doc="scale of the initial flow noise (1: pi0's sampling; "
+                       "0: the deterministic flow from the centre)")
+
+
+@dataclass
 class Bench:
     batch_sizes: list[int] = num(MISSING, gt=0, le=MAX_ENVS)
     steps: int = num(MISSING, gt=0, le=100_000)
@@ -240,6 +254,7 @@ class Config:
                                doc="share of a batch given per-env work at a time")
     task: Task = field(default_factory=Task)
     camera: Camera = field(default_factory=Camera)
+    sampling: Sampling = field(default_factory=Sampling)
     bench: Bench = field(default_factory=Bench)
     video: Video = field(default_factory=Video)
     coupling: Coupling = field(default_factory=Coupling)

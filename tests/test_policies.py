@@ -1,5 +1,6 @@
 """Base policy: flow matching reproduces a bimodal action distribution; chunks re-plan."""
 
+import dataclasses
 import functools
 
 import jax
@@ -46,6 +47,14 @@ def test_flow_matching_reproduces_bimodal_2d_distribution():
         assert np.median(d) < 0.1, np.median(d)
     # Almost nothing in between: a unimodal regressor would put its mass at x = 0.
     assert np.mean(np.abs(s[:, 0]) < 0.5) < 0.05
+    # sampling.noise = 0: the flow integrated from the centre, the same chunk whatever the key
+    # (and for every row of one observation); noise 1 draws differ.
+    det = FlowPolicy(functools.partial(MLPTorso, (16,)), dataclasses.replace(pol.cfg, noise=0.0))
+    a, b = (np.asarray(det.sample_chunk(params, jp.zeros((8, 3)), jax.random.PRNGKey(k))) for k in (3, 4))
+    np.testing.assert_array_equal(a, b)
+    assert np.ptp(a, axis=0).max() == 0.0
+    drawn = np.asarray(pol.sample_chunk(params, jp.zeros((8, 3)), jax.random.PRNGKey(3)))
+    assert np.ptp(drawn, axis=0).max() > 0.1
 
 
 class _CountingPolicy:

@@ -28,6 +28,10 @@ class FlowConfig:
     hidden: int = 512
     depth: int = 3
     steps: int = 10
+    # Scale of the Gaussian noise the Euler integration starts from when sampling: 1 draws from
+    # the learned distribution (pi0's sampling); 0 integrates from its centre, one chunk per
+    # observation (NOTES.md, session 31). Training never samples, so it does not depend on it.
+    noise: float = 1.0
 
 
 class VelocityNet(nn.Module):
@@ -101,7 +105,7 @@ class FlowPolicy:
     def sample_chunk(self, params: Any, obs: Any, key: jax.Array) -> jax.Array:
         norm, net_vars = params["norm"], {"params": params["params"]}
         b = jax.tree.leaves(obs)[0].shape[0]
-        x = jax.random.normal(key, (b, self.horizon, self.action_dim))
+        x = self.cfg.noise * jax.random.normal(key, (b, self.horizon, self.action_dim))
         dt = 1.0 / self.cfg.steps
         # images encoded once per chunk, not once per Euler step
         emb = self.net.apply(net_vars, _normalise_obs(norm, obs), method=VelocityNet.embed)

@@ -368,7 +368,8 @@ def stage(job) -> dict:
     # predictor: the GRASP and INSERT terminal states are kept beside them and scored again by
     # whatever predictors exist, so `make reproduce`'s second evaluate rolls out only the new
     # (foresight) rows.
-    conf = select(cfg, ["task", "camera", "eval.episodes", "eval.seeds", "residual.alpha", "gripper"])
+    conf = select(cfg, ["task", "camera", "eval.episodes", "eval.seeds", "residual.alpha", "gripper",
+                        "sampling"])
     conf["oracle_banks"] = eval_bank_prefix(run_dir)  # held-out (eval_*) or training (start_*)
     prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
                                                    *(q for _, _, ins in methods.values() for q in ins)}}

@@ -347,6 +347,9 @@ def chunk_error(policy: FlowPolicy, variables: Any, frames: dict, arrays: dict, 
     units, over `n` frames drawn from `rows` (`phase` as `chunk_targets` takes it). A policy
     that fails in closed loop with small values here drifts off the demonstrations' states; one
     with large values has not fitted them (NOTES.md, session 19: chunk jitter, grip flicker)."""
+    # Draws of the learned distribution whatever `sampling.noise` rolls out with (train-base's
+    # outputs do not depend on that key).
+    policy = make_policy(dataclasses.replace(policy.cfg, noise=1.0))
     rng = np.random.default_rng(seed)
     sel = np.sort(rng.choice(rows, min(n, len(rows)), replace=False))
     obs = {k: frames[k][sel] for k in ("third", "wrist", "proprio")}
