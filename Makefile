@@ -52,7 +52,9 @@ reproduce: install
 lint: install
 	$(BIN)/ruff check frx tests
 
-# Offline wheels for a GPU box with Python 3.12 and JAX but without MuJoCo/MJX/brax/hydra.
+# Offline wheels for a GPU box with Python 3.12 and JAX but without MuJoCo/MJX/brax/hydra, then
+# without MuJoCo's viewer/Filament parts and MJX's test models (38.6 -> 15.2 MB): a device call
+# carries 64 MiB, wheelhouse and run-directory seed together (tools/slim_wheels.py).
 wheelhouse:
 	$(PY) -m pip download -q --only-binary=:all: --no-deps --python-version 3.12 \
 	  --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
@@ -61,6 +63,4 @@ wheelhouse:
 	  absl-py etils glfw pyopengl trimesh tqdm ml-collections jaxopt tensorboardX
 	# omegaconf==2.3.0 pins antlr4 4.9.*, which PyPI has as an sdist only (pure Python).
 	$(PY) -m pip download -q --no-deps --no-binary=:all: -d wheelhouse antlr4-python3-runtime==4.9.3
-	# Without MuJoCo's viewer/Filament parts and MJX's test models (38.6 -> ~14 MB): a device call
-	# carries 64 MiB, wheelhouse and run-directory seed together (tools/slim_wheels.py).
 	$(PY) tools/slim_wheels.py wheelhouse
