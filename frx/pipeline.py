@@ -288,6 +288,12 @@ def command_for(rel: str) -> str:
 
 # ---- running one stage --------------------------------------------------------------------------
 
+def _maker(path: Path, run_dir: Path) -> str:
+    """The `frx` command that makes `path` (for refusals that say what to run)."""
+    rel = owner(path, run_dir)
+    return command_for(rel) if rel else "the stage that makes it"
+
+
 def need(path: Path, run_dir: Path) -> None:
     """Refuse, before any work, an upstream artifact that is absent, unfinished or damaged,
     naming the command that makes it."""
@@ -298,8 +304,7 @@ def need(path: Path, run_dir: Path) -> None:
                              f"run_dir={run_dir}` first, or point run_dir= at an existing run")
     rel = owner(path, run_dir)
     if not path.exists() and not manifest.stand_in(path).is_file():
-        maker = command_for(rel) if rel else "the stage that makes it"
-        raise errors.Refused(f"{path} is missing; run `frx {maker} run_dir={run_dir}` first")
+        raise errors.Refused(f"{path} is missing; run `frx {_maker(path, run_dir)} run_dir={run_dir}` first")
     if rel is None:
         return
     d, cmd = run_dir / rel, command_for(rel)
@@ -349,11 +354,10 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
     for job in pending:  # a stage about to run reads its inputs: a fingerprint alone will not do
         for p in job.inputs:
             if not p.exists():
-                rel = owner(p, job.run_dir)
-                maker = command_for(rel) if rel else "the stage that makes it"
                 raise errors.Refused(f"{p} was left out of this run directory (only its fingerprint, "
                                      f"{manifest.stand_in(p).name}, is here) and `frx {stage.name}` must "
-                                     f"read it: re-make it with `frx {maker} --force run_dir={job.run_dir}`")
+                                     f"read it: re-make it with `frx {_maker(p, job.run_dir)} --force "
+                                     f"run_dir={job.run_dir}`")
     run = stage.function()
     fresh_staging_caches()
     metrics = run(pending) if stage.grouped else [run(job) for job in pending]

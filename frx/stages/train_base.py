@@ -218,9 +218,10 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
     With `ckpt`, the whole training state is saved there every `ckpt_every` chunks, and a run
     with the same group, recipes and seed resumes from it (a call killed at a device time limit
     loses at most `ckpt_every` chunks). `clock`: when the caller's run began (default: now); a
-    checkpoint records the time spent since then plus what the run it resumed had recorded, so
-    a policy's `wall_time_total_s` is the training's wall time across calls (the chunks a cut call
-    did after its last checkpoint are not in it: they are done again)."""
+    checkpoint records the time spent since then plus what the run it resumed had recorded, and
+    each policy's metrics carry that as `resumed_elapsed_s` (`run` adds it to its own time for
+    `wall_time_total_s`; the chunks a cut call did after its last checkpoint are not in it: they
+    are done again)."""
     policy = make_policy(flow)
     G = len(group.names)
     base = group.recipes[0]
