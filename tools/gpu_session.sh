@@ -32,25 +32,32 @@ if [ ! -f "$DEV/site/.ok" ]; then
     wheelhouse/*.whl wheelhouse/*.tar.gz > "$DEV/res/pip.log" 2>&1 || { cat "$DEV/res/pip.log"; exit 1; }
   touch "$DEV/site/.ok"
 fi
-# The parts may come in two calls: a carry is 64 MiB, and the wheelhouse (first call on a fresh
-# machine) plus a big seed can exceed it. Carry the first parts (with state.parts, the list
-# pack writes) as .device/seed beside the wheelhouse, the rest as .device/seed2 in the next call
-# (an ignored path a call does not carry stays on a warm machine). A seed with parts missing
-# stops the call before any step, so nothing runs on a half-restored run dir.
-seed_parts() {  # the listed parts in order, from seed/ or seed2/, or nothing if one is missing
+# The parts may come in several calls: a carry is 64 MiB, and the wheelhouse (first call on a
+# fresh machine) plus a paper-scale run dir (~80 MB) exceed it. `python tools/device_state.py
+# seed` deals home's run dir into .device/seed (beside the wheelhouse), .device/seed2, ...
+# (state.parts in each), one per call (an ignored path a call does not carry stays on a warm
+# machine), and writes .device/home.list, home's inventory (see pack). A seed with parts missing
+# leaves the run dir alone: only the steps that never read it (benches, phase-parity,
+# determinism) run, the state is not packed (it would replace the good seed at home with a
+# half one), and the call exits 3 after them; the next call brings the rest.
+seed_parts() {  # the listed parts in order, from any seed*/ folder, or nothing if one is missing
   local list=$1 name size f out=()
   while read -r name size; do
-    f=$(ls "$DEV/seed/$name" "$DEV/seed2/$name" 2>/dev/null | head -1)
+    f=$(ls "$DEV"/seed*/"$name" 2>/dev/null | head -1)
     if [ -z "$f" ] || [ "$(stat -c %s "$f")" != "$size" ]; then echo "missing $name"; return 1; fi
     out+=("$f")
   done < "$list"
   printf '%s\n' "${out[@]}"
 }
 if [ ! -f "$RUN/.done-demos" ]; then
-  list=$(ls "$DEV"/seed/state.parts "$DEV"/seed2/state.parts 2>/dev/null | head -1)
+  list=$(ls "$DEV"/seed*/state.parts 2>/dev/null | head -1)
   if [ -n "$list" ]; then
-    parts=$(seed_parts "$list") || { echo "== seed incomplete ($parts of $(wc -l < "$list") listed in state.parts): carry the rest as .device/seed2"; exit 3; }
-    cat $parts | tar -xzf - -C "$DEV" && echo "== seeded run dir from $(echo $parts | wc -w) parts ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
+    if parts=$(seed_parts "$list"); then
+      cat $parts | tar -xzf - -C "$DEV" && echo "== seeded run dir from $(echo $parts | wc -w) parts ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
+    else
+      SEED_INCOMPLETE=1
+      echo "== seed incomplete ($parts of $(wc -l < "$list") listed in state.parts): only run-dir-free steps run; carry the next .device/seedN"
+    fi
   elif ls "$DEV"/seed/state.tar.gz.part-* > /dev/null 2>&1; then  # a seed packed before state.parts
     cat "$DEV"/seed/state.tar.gz.part-* | tar -xzf - -C "$DEV" && echo "== seeded run dir from .device/seed ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
   fi
@@ -79,7 +86,24 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   -o -name '*.log' -o -name '*.tsv' -o -name '*.txt' \) -size -2M -print0 | tar -czf "$OUT/results.tar.gz" --null -T -)
   # $OUT files come back only up to 16 MiB each (8 files): the state goes in 15 MB parts.
   rm -f "$OUT"/state.tar.gz.part-* "$OUT/state.parts"
-  local ex=(--exclude=demos.npz --exclude=ckpt --exclude=terminals --exclude=params_raw --exclude=variants)
+  [ -n "${SEED_INCOMPLETE:-}" ] && return 0  # the run dir here is not the run: send no state
+  # Left out: the demo dataset (hundreds of MB), checkpoints of unfinished training (tens of MB
+  # each), the bases' raw weights and the variant meshes; tools/device_state.py EXCLUDE agrees.
+  # Terminal and label banks ship (~1 MB each): a stage re-made from them on another machine
+  # would differ (XLA:GPU is not bit-identical run to run, NOTES session 32) and make every
+  # later stage stale.
+  local ex=(--exclude=demos.npz --exclude=ckpt --exclude=params_raw --exclude=variants)
+  # With home's inventory (.device/home.list, carried) only the artifact units home lacks go
+  # back (a paper-scale run dir is more than a call brings back); without it, all of run/.
+  local members=(run)
+  if [ -f "$DEV/home.list" ]; then
+    python3 tools/device_state.py delta --root "$DEV" --home-list "$DEV/home.list" > "$DEV/res/delta.txt" \
+      || { echo "== delta failed: packing all of run/"; echo run > "$DEV/res/delta.txt"; }
+    # run/.device_delta (what this pack sends) always ships: the state is never empty.
+    cp "$DEV/res/delta.txt" "$RUN/.device_delta"
+    mapfile -t members < "$DEV/res/delta.txt"
+    members+=(run/.device_delta)
+  fi
   # demos.npz stays behind, its fingerprint comes home beside it (frx.manifest.stand_in): the
   # bases made from it stay up to date in a seeded run dir (frx status, backward, reproduce).
   local npz="$RUN/demos/demos.npz"
@@ -91,7 +115,8 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   # wheelhouse (`make wheelhouse` slims MuJoCo's wheels), and a carry is 64 MiB in all. A fresh
   # machine then skips those compiles. The state itself always ships: at paper scale it is
   # ~49 MB (four base policies), which leaves the cache no room.
-  local state_b; state_b=$(cd "$DEV" && tar -czf - "${ex[@]}" run | wc -c)
+  local state_b; state_b=$(cd "$DEV" && tar -czf - "${ex[@]}" "${members[@]}" | wc -c)
+  [ "$state_b" -gt 60000000 ] && echo "== state $state_b bytes: more than a call brings back (~64 MiB); carry .device/home.list to send only what home lacks"
   (cd "$DEV" && ls -t jaxcache 2>/dev/null | grep -- '-cache$' | while read -r f; do
      printf '%s\t%s\n' "$(stat -c %s "jaxcache/$f")" "$f"; done) > "$DEV/res/jaxcache_entries.tsv"
   awk -F'\t' -v left=$(( ${CACHE_BUDGET:-50000000} - state_b )) '{ if ($1 <= left) { left -= $1; print "jaxcache/" $2 } }' \
@@ -99,11 +124,13 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   awk -F'\t' '{ n++; b += $1 } END { printf "jaxcache: %d entries, %d bytes; state %s bytes; shipped ", n, b, '"$state_b"' }' \
     "$DEV/res/jaxcache_entries.tsv" > "$DEV/res/jaxcache.txt"
   wc -l < "$DEV/res/jaxcache_shipped.txt" >> "$DEV/res/jaxcache.txt"
-  (cd "$DEV" && tar -czf - "${ex[@]}" run -T res/jaxcache_shipped.txt \
+  (cd "$DEV" && tar -czf - "${ex[@]}" "${members[@]}" -T res/jaxcache_shipped.txt \
     | split -b 15000000 -a 1 - "$OUT/state.tar.gz.part-")
   (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
+  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism) ;;
+    *) echo "== $name: not run (seed incomplete)"; return 0 ;; esac; fi
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
   local left=$(( DEADLINE - ($(date +%s) - START) ))
   if [ "$left" -lt 30 ]; then echo "== $name: not started, $left s left"; return 1; fi
@@ -208,5 +235,6 @@ print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") |
     *) echo "unknown step $s"; exit 2 ;;
   esac || break
 done
-cat "$DEV/res/times.tsv"
+cat "$DEV/res/times.tsv" 2>/dev/null
 pack
+[ -z "${SEED_INCOMPLETE:-}" ] || exit 3

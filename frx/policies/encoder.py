@@ -31,13 +31,15 @@ def conv_as_matmul(x: jax.Array, kernel: jax.Array, stride: int = 2) -> jax.Arra
 
 
 def default_impl() -> str:
-    """What Conv3x3's impl="auto" resolves to: FRX_CONV_IMPL if set, else matmul on the CPU."""
+    """What Conv3x3's impl="auto" resolves to: FRX_CONV_IMPL if set, else matmul, on every
+    backend. Measured (tools/bench_train_base.py, NOTES.md session 32): on an H200 a train-base
+    step of the four-policy group took 30.3 ms with cuDNN convolutions and 3.9 ms as matmuls
+    (under vmap a convolution becomes a grouped one), one policy alone 1.51 vs 1.32 ms; on the
+    CPU the convolution's in-loop gradients are naive loop nests (jax-ml/jax#12868)."""
     forced = os.environ.get("FRX_CONV_IMPL", "auto")
     if forced not in ("auto", "conv", "matmul"):
         raise ValueError(f"FRX_CONV_IMPL={forced!r}: expected auto, conv or matmul")
-    if forced != "auto":
-        return forced
-    return "matmul" if jax.default_backend() == "cpu" else "conv"
+    return "matmul" if forced == "auto" else forced
 
 
 class Conv3x3(nn.Module):
@@ -46,8 +48,10 @@ class Conv3x3(nn.Module):
     On XLA:CPU a convolution's gradients are emitted as naive loop nests when the convolution
     sits inside a loop (jax-ml/jax#12868): a train-base chunk (`lax.scan`) ran 11x slower per
     step than the same step jitted alone, 2.3 s per 32-sample step at 64 x 64 (NOTES.md,
-    session 18). The CPU therefore computes the same sum as slices + a matmul; other backends
-    keep the convolution (cuDNN). `impl` forces either ("matmul" / "conv") for tests; the
+    session 18). On a GPU, `vmap` over a group's parameters turns a convolution into a grouped
+    one, which cuDNN ran 7.8x slower than the matmul form (session 32). So every backend
+    computes the same sum as slices + a matmul by default. `impl` forces either ("matmul" /
+    "conv") for tests; the
     FRX_CONV_IMPL environment variable sets what "auto" means (read when a program is traced),
     so `tools/bench_train_base.py` can time both forms on one backend without a config key
     (the two compute the same sum, so results and run-directory freshness do not depend on it)."""

@@ -1,0 +1,168 @@
+"""tools/device_state.py and tools/gpu_session.sh's seed / pack: a run directory bigger than a
+device call carries or brings back moves in parts, and only what home lacks comes back."""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+import device_state as ds  # noqa: E402
+
+
+def _run_dir(home: Path, big: int = 40_000) -> Path:
+    """A run dir shaped like a real one: artifact units with manifests, an orbax-like params
+    folder of content-named files, left-out files, .done marks. Random bytes (incompressible)."""
+    run = home / "run"
+    files = {
+        "demos/manifest.json": b"{}", "demos/start_grasp.npz": os.urandom(big),
+        "demos/demos.npz.fingerprint": b"abc\n", "demos/demos.npz": os.urandom(big),
+        "base/manifest.json": b"{}", "base/phase_1/params/d/aa11": os.urandom(big),
+        "base/phase_1/params/d/bb22": os.urandom(big), "base/ckpt/state": os.urandom(big),
+        "residual/constant/phase_1/manifest.json": b"{}",
+        "residual/constant/phase_1/params/d/cc33": os.urandom(big),
+        "eval/manifest.json": b"{}", "eval/partial.json": b'{"a": 1}', "eval/table.md": b"|x|",
+        ".done-demos": b"", ".done-base": b"",
+    }
+    for rel, data in files.items():
+        (run / rel).parent.mkdir(parents=True, exist_ok=True)
+        (run / rel).write_bytes(data)
+    return run
+
+
+def _unpack(dirs: list[Path], into: Path) -> None:
+    """What gpu_session.sh does with a complete seed: the listed parts, in order, untarred."""
+    names = [line.split()[0] for line in (dirs[0] / "state.parts").read_text().splitlines()]
+    blob = b"".join(next(d / n for d in dirs if (d / n).exists()).read_bytes() for n in names)
+    into.mkdir(parents=True, exist_ok=True)
+    (into / "blob.tgz").write_bytes(blob)
+    with tarfile.open(into / "blob.tgz") as tar:
+        tar.extractall(into, filter="tar")
+    (into / "blob.tgz").unlink()
+
+
+def test_seed_deals_parts_into_carries_that_fit_and_restore_the_run(tmp_path, monkeypatch):
+    home, dev = tmp_path / "home", tmp_path / "dev"
+    _run_dir(home)
+    monkeypatch.setattr(ds, "PART", 30_000)
+    dirs = ds.seed(home, dev, first=70_000, each=100_000)
+    assert [d.name for d in dirs][:2] == ["seed", "seed2"] and len(dirs) >= 2
+    for i, d in enumerate(dirs):
+        size = sum(p.stat().st_size for p in d.iterdir())
+        assert size <= (70_000 if i == 0 else 100_000), (d, size)
+        assert (d / "state.parts").read_text() == (dirs[0] / "state.parts").read_text()
+    device = tmp_path / "device"
+    _unpack(dirs, device)
+    # Everything but the left-out files arrived, byte for byte, with home's mtimes (whole s).
+    assert ds.inventory(device) == ds.inventory(home)
+    assert not (device / "run/demos/demos.npz").exists() and not (device / "run/base/ckpt").exists()
+    assert (device / "run/.done-base").exists()
+    # Nothing changed on the device: nothing to send back.
+    assert ds.delta(device, ds.read_list(dev / "home.list")) == []
+
+
+def test_delta_ships_changed_units_whole_and_ignores_left_out_files(tmp_path):
+    home, dev = tmp_path / "home", tmp_path / "dev"
+    _run_dir(home)
+    dirs = ds.seed(home, dev, first=10**9, each=10**9)
+    device = tmp_path / "device"
+    _unpack(dirs, device)
+    inv = ds.read_list(dev / "home.list")
+    run = device / "run"
+    (run / "base/ckpt").mkdir()
+    (run / "base/ckpt/state").write_bytes(b"new checkpoint")  # left out: never a change
+    (run / "demos/demos.npz").write_bytes(b"re-collected")
+    assert ds.delta(device, inv) == []
+    (run / "eval/table.md").unlink()  # gone inside a unit: the unit ships
+    (run / "base/phase_1/params/d/aa11").unlink()  # re-saved orbax params: new content names
+    (run / "base/phase_1/params/d/dd44").write_bytes(b"weights")
+    (run / ".done-eval").write_bytes(b"")  # a lone file
+    (run / "predictor/phase_2").mkdir(parents=True)  # a new unit
+    (run / "predictor/phase_2/manifest.json").write_bytes(b"{}")
+    (run / "residual/foresight/phase_2").mkdir(parents=True)  # a stage without its manifest yet
+    (run / "residual/foresight/phase_2/curve.csv").write_bytes(b"1,2\n")
+    assert ds.delta(device, inv) == ["run/.done-eval", "run/base", "run/eval", "run/predictor/phase_2",
+                                     "run/residual/foresight/phase_2/curve.csv"]
+
+
+def _pack_units(device: Path, units: list[str], out: Path) -> None:
+    """What gpu_session.sh's pack sends for these units (tar.gz, left-out files excluded, parts)."""
+    blob = ds._tar_gz(device, units)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = ds.split_parts(blob, 20_000)
+    for name, data in parts:
+        (out / name).write_bytes(data)
+    (out / "state.parts").write_text("".join(f"{n} {len(d)}\n" for n, d in parts))
+
+
+def test_merge_replaces_units_whole_keeps_home_files_and_refuses_missing_parts(tmp_path):
+    home, dev = tmp_path / "home", tmp_path / "dev"
+    _run_dir(home)
+    device = tmp_path / "device"
+    _unpack(ds.seed(home, dev, first=10**9, each=10**9), device)
+    run = device / "run"
+    (run / "base/phase_1/params/d/aa11").unlink()
+    (run / "base/phase_1/params/d/dd44").write_bytes(b"weights")
+    (run / ".done-eval").write_bytes(b"")
+    out = tmp_path / "out"
+    _pack_units(device, ds.delta(device, ds.read_list(dev / "home.list")), out)
+    # A part the device left out: home is not touched.
+    last = sorted(out.glob("state.tar.gz.part-*"))[-1]
+    moved = last.rename(tmp_path / last.name)
+    before = ds.inventory(home)
+    with pytest.raises(SystemExit, match="missing or short"):
+        ds.merge(home, out, dev)
+    assert ds.inventory(home) == before
+    moved.rename(last)
+    merged = ds.merge(home, out, dev)
+    assert "run/base" in merged and "run/.done-eval" in merged
+    params = home / "run/base/phase_1/params/d"
+    assert sorted(p.name for p in params.iterdir()) == ["bb22", "dd44"]  # the stale hash is gone
+    assert (home / "run/base/ckpt/state").exists()  # home's own left-out files stay
+    assert (home / "run/demos/demos.npz").exists()
+    # home.list now describes the merged home: the device has nothing more to send.
+    assert ds.delta(device, ds.read_list(dev / "home.list")) == []
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
+def test_gpu_session_runs_only_run_dir_free_steps_until_every_seed_part_came(tmp_path, monkeypatch):
+    """The driver itself: with seed2 missing it runs no stage, sends no state and exits 3; with
+    it, it seeds the run dir and (home.list carried) sends back only its own delta record."""
+    repo, home = tmp_path / "repo", tmp_path / "home"
+    (repo / "tools").mkdir(parents=True)
+    shutil.copy(ROOT / "tools/gpu_session.sh", repo / "tools")
+    shutil.copy(ROOT / "tools/device_state.py", repo / "tools")
+    (repo / ".device/site").mkdir(parents=True)
+    (repo / ".device/site/.ok").write_text("")  # the wheels count as installed
+    _run_dir(home)
+    dev = repo / ".device"
+    monkeypatch.setattr(ds, "PART", 30_000)
+    dirs = ds.seed(home, dev, first=70_000, each=10**9)
+    assert len(dirs) == 2
+    aside = tmp_path / "seed2"
+    dirs[1].rename(aside)
+    env = dict(os.environ, OUT=str(tmp_path / "out1"), DEADLINE="100", PATH=os.environ["PATH"])
+    r = subprocess.run(["bash", "tools/gpu_session.sh", "base-rows"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert "seed incomplete" in r.stdout and "base-rows: not run (seed incomplete)" in r.stdout
+    assert not list((tmp_path / "out1").glob("state.*"))
+    aside.rename(dirs[1])
+    env["OUT"] = str(tmp_path / "out2")
+    r = subprocess.run(["bash", "tools/gpu_session.sh"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "seeded run dir from" in r.stdout, r.stdout + r.stderr
+    here = ds.inventory(dev)
+    assert here.pop(ds.DELTA_FILE)[0] == 0  # nothing to send: an empty record of it
+    assert here == ds.inventory(home)
+    blob = b"".join(p.read_bytes() for p in sorted((tmp_path / "out2").glob("state.tar.gz.part-*")))
+    with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
+        assert tar.getnames() == ["run/.device_delta"]
