@@ -6,7 +6,8 @@
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
 # Steps: bench (4096 envs + bounds), bench-train (train-base step: conv vs matmul form), bench-phases (full vs per-phase contact models), phase-parity
 # (expert per-phase success, full vs phase models, MJX), bench-sizes, bench-dense, demos (paper-scale
-# expert demos = the expert success measurement), base, ablate (base-recipe variants), base-rows (the
+# expert demos = the expert success measurement), base, time-base (demos + base in a scratch run dir: train-base's
+# wall time), ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
 # (the three at once, grouped), backward
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
@@ -38,7 +39,7 @@ fi
 # (state.parts in each), one per call (an ignored path a call does not carry stays on a warm
 # machine), and writes .device/home.list, home's inventory (see pack). A seed with parts missing
 # leaves the run dir alone: only the steps that never read it (benches, phase-parity,
-# determinism) run, the state is not packed (it would replace the good seed at home with a
+# determinism, time-base) run, the state is not packed (it would replace the good seed at home with a
 # half one), and the call exits 3 after them; the next call brings the rest.
 seed_parts() {  # the listed parts in order, from any seed*/ folder, or nothing if one is missing
   local list=$1 name size f out=()
@@ -129,7 +130,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
-  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism) ;;
+  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism|time-base) ;;
     *) echo "== $name: not run (seed incomplete)"; return 0 ;; esac; fi
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
   local left=$(( DEADLINE - ($(date +%s) - START) ))
@@ -195,6 +196,15 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
              (cd "$0/det1" && find . -name "*.npz" | sort | xargs md5sum) > "$0/res/determinism.md5"
              cd "$0/det2" && { md5sum -c "$0/res/determinism.md5" && echo "determinism: bit-identical"; } \
                || echo "determinism: NOT bit-identical on this device"' "$DEV" ;;
+    # time-base: issue 16's wall-time measurement, demos -> train-base in a scratch run dir of
+    # its own (the run's bases stay as they are: re-collected demos differ on a GPU, which would
+    # make them stale), so it runs on a machine still waiting for its seed. train-base's
+    # metrics come home as res/time_base_*.json.
+    time-base) step time-base bash -c 'set -e; R="$0/scratch"
+             python3 -m frx.cli collect-demos scale="$1" run_dir="$R"
+             python3 -m frx.cli train-base scale="$1" run_dir="$R"
+             cp "$R/base/metrics.json" "$0/res/time_base_metrics.json"
+             cp "$R/base/manifest.json" "$0/res/time_base_manifest.json"' "$DEV" "$SCALE" ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ${DEMO_ARGS:-} ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ;;
     # ablate: base-recipe variants (ablate.variants) side by side, rolled out from the selection starts.
