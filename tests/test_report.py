@@ -32,3 +32,28 @@ def test_report_from_artifacts(tmp_path):
     md = (tmp_path / "out" / "report.md").read_text()
     assert "| foresight | 90.0 ± 1.0 [95.7 ± 3.3] |" in md  # ours beside the paper's
     assert "| insert_rotate | not trained |" in md
+
+
+def test_stage_times_count_a_grouped_residual_run_once_and_resumed_time_in_full(tmp_path):
+    """Without `frx reproduce`'s log the report adds up the artifacts' own times: the three
+    constant residuals trained as one program (session 32: 697 s in two calls, each manifest
+    holding the last call's 414 s) count once, with the time across the resume; train-base's
+    total across resumed calls replaces its last call's time."""
+    run = tmp_path / "run"
+    for k in (1, 2, 3):
+        d = run / "residual" / "constant" / f"phase_{k}"
+        d.mkdir(parents=True)
+        manifest.write(d, "train-residual", {}, [], None, 414.0)
+        (d / "metrics.json").write_text(json.dumps({"wall_time_s": 697.0 + k,
+                                                    "trained_with_phases": [1, 2, 3]}))
+    d = run / "residual" / "foresight" / "phase_2"
+    d.mkdir(parents=True)
+    manifest.write(d, "train-residual", {}, [], None, 300.0)
+    (d / "metrics.json").write_text(json.dumps({"wall_time_s": 310.0, "trained_with_phases": [2]}))
+    (run / "base").mkdir()
+    manifest.write(run / "base", "train-base", {}, [], None, 262.0)
+    (run / "base" / "metrics.json").write_text(json.dumps({"wall_time_total_s": 660.0}))
+    manifests = {str(p.parent.relative_to(run)): manifest.read(p.parent) for p in run.rglob(manifest.NAME)}
+    walls = report.stage_times(run, manifests)
+    assert walls == {"residual/constant/phase_1+2+3": 700.0, "residual/foresight/phase_2": 310.0,
+                     "base": 660.0, "total": 1670.0}

@@ -38,6 +38,37 @@ def _json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def stage_times(run_dir: Path, manifests: dict[str, dict]) -> dict[str, float]:
+    """Each artifact's stage time when no `frx reproduce` log exists (stages run one by one, as
+    tools/gpu_session.sh does). A manifest holds its last invocation's time only, so where the
+    stage records its time across resumed calls (train-base's `wall_time_total_s`, a residual
+    run's `wall_time_s`: checkpoints carry the elapsed time) that one counts; residual runs
+    trained as one grouped program ("trained_with_phases") count once, under one name."""
+    walls: dict[str, float] = {}
+    groups: set[tuple] = set()
+    for k, v in manifests.items():
+        if not v.get("wall_time_s"):
+            continue
+        m = _json(run_dir / k / "metrics.json") or {}
+        secs = float(v["wall_time_s"])
+        if m.get("wall_time_total_s"):
+            secs = float(m["wall_time_total_s"])
+        elif k.startswith("residual/") and m.get("wall_time_s"):
+            secs = max(secs, float(m["wall_time_s"]))
+        together = m.get("trained_with_phases") or []
+        if k.startswith("residual/") and len(together) > 1:
+            reward = Path(k).parent.name
+            name = f"residual/{reward}/phase_{'+'.join(str(x) for x in together)}"
+            if (reward, tuple(together)) in groups:
+                walls[name] = max(walls[name], round(secs, 1))
+                continue
+            groups.add((reward, tuple(together)))
+            k = name
+        walls[k] = round(secs, 1)
+    walls["total"] = round(sum(walls.values()), 1)
+    return walls
+
+
 def summarize(run_dir: Path, scale: str) -> dict:
     manifests = {str(p.parent.relative_to(run_dir)): manifest.read(p.parent)
                  for p in sorted(run_dir.rglob(manifest.NAME))}
@@ -46,8 +77,7 @@ def summarize(run_dir: Path, scale: str) -> dict:
     # included); without that log, each artifact's own stage time from its manifest.
     walls = manifest.wall_times(run_dir / "reproduce_times.json")
     if walls is None:
-        walls = {k: round(float(v["wall_time_s"]), 1) for k, v in manifests.items() if v.get("wall_time_s")}
-        walls["total"] = round(sum(walls.values()), 1)
+        walls = stage_times(run_dir, manifests)
     pick = lambda field: Counter(v.get(field, "unknown") for v in manifests.values()).most_common(1)  # noqa: E731
     ev = _json(run_dir / "eval" / "metrics.json") or {"success": {}, "terminal_score": {}}
     success = {m: {g: r[:2] for g, r in grans.items()} for m, grans in ev["success"].items()}
