@@ -130,7 +130,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
-  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism|time-base) ;;
+  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base) ;;
     *) echo "== $name: not run (seed incomplete)"; return 0 ;; esac; fi
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
   local left=$(( DEADLINE - ($(date +%s) - START) ))
@@ -191,11 +191,14 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     # determinism: the smoke-scale collection twice on this device, every .npz it writes compared
     # byte for byte with the first run's md5s (identical on the CPU, NOTES session 25; XLA:GPU may
     # sum scatters with atomics). A mismatch is reported, not fatal: later steps still run.
-    determinism) step determinism bash -c 'set -e; for i in 1 2; do rm -rf "$0/det$i"
-             python3 -m frx.cli collect-demos scale=smoke run_dir="$0/det$i" > "$0/res/determinism_$i.log" 2>&1; done
-             (cd "$0/det1" && find . -name "*.npz" | sort | xargs md5sum) > "$0/res/determinism.md5"
-             cd "$0/det2" && { md5sum -c "$0/res/determinism.md5" && echo "determinism: bit-identical"; } \
-               || echo "determinism: NOT bit-identical on this device"' "$DEV" ;;
+    # determinism-strict: the same with XLA:GPU's deterministic ops (XLA_FLAGS), which session
+    # 32's `determinism` said the default lacks; the two logs' collect-demos times give its cost.
+    determinism|determinism-strict) [ "$s" = determinism-strict ] && x="--xla_gpu_deterministic_ops=true" || x=""
+          step "$s" env XLA_FLAGS="${XLA_FLAGS:-} $x" bash -c 'set -e; for i in 1 2; do rm -rf "$0/det$i"
+             python3 -m frx.cli collect-demos scale=smoke run_dir="$0/det$i" > "$0/res/$1_$i.log" 2>&1; done
+             (cd "$0/det1" && find . -name "*.npz" | sort | xargs md5sum) > "$0/res/$1.md5"
+             cd "$0/det2" && { md5sum -c "$0/res/$1.md5" && echo "$1: bit-identical"; } \
+               || echo "$1: NOT bit-identical on this device"' "$DEV" "$s" ;;
     # time-base: issue 16's wall-time measurement, demos -> train-base in a scratch run dir of
     # its own (the run's bases stay as they are: re-collected demos differ on a GPU, which would
     # make them stale), so it runs on a machine still waiting for its seed. train-base's
