@@ -65,8 +65,13 @@ def ppo_config(cfg: Any):
 
 
 def net_sizes(cfg: Any) -> dict:
-    """The residual network's layer sizes."""
-    return {"lstm": tuple(int(x) for x in cfg.residual.lstm), "mlp": tuple(int(x) for x in cfg.residual.mlp)}
+    """The residual network's layer sizes (and its initial log std where it is not the original
+    -0.5: these are also what a residual run's resume fingerprint holds, so runs made before
+    the key existed keep theirs)."""
+    out = {"lstm": tuple(int(x) for x in cfg.residual.lstm), "mlp": tuple(int(x) for x in cfg.residual.mlp)}
+    if float(cfg.residual.init_log_std) != -0.5:
+        out["init_log_std"] = float(cfg.residual.init_log_std)
+    return out
 
 
 def residual_net(cfg: Any):

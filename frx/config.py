@@ -153,6 +153,23 @@ def validate(cfg: DictConfig) -> None:
                "stay under 2^31 values)", n)
 
 
+# Keys added after run directories had been made without them: at these values they are left
+# out of what `select` returns (what manifests record and hash), so those artifacts stay up to
+# date; any other value is recorded, and makes them stale as a change should.
+LATE_DEFAULTS = {"residual.init_log_std": -0.5}
+
+
+def _drop_late_defaults(key: str, value):
+    if not isinstance(value, dict):
+        return value
+    out = dict(value)
+    for late, default in LATE_DEFAULTS.items():
+        section, _, leaf = late.rpartition(".")
+        if section == key and leaf in out and out[leaf] == default:
+            del out[leaf]
+    return out
+
+
 def select(cfg: DictConfig, keys: list[str]) -> dict:
     """{key: resolved value} for dotted keys (what a stage's manifest records it was made with).
     The key `scene` gives the fingerprint of the task's scene file (assets/*.xml: geometry and
@@ -166,7 +183,8 @@ def select(cfg: DictConfig, keys: list[str]) -> dict:
             out[k] = manifest.fingerprint(ASSET)
             continue
         v = OmegaConf.select(cfg, k)
-        out[k] = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+        v = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+        out[k] = _drop_late_defaults(k, v)
     return out
 
 

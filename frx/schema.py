@@ -164,6 +164,12 @@ class Residual:
     checkpoint_every: int = num(10, gt=0, doc="iterations between resumable checkpoints (ckpt/)")
     lstm: list[int] = num([256, 256], gt=0, le=4096)
     mlp: list[int] = num([512, 256, 128], gt=0, le=8192)
+    # The residual Gaussian's initial log std (the actor's mean starts at 0). Measured (NOTES.md,
+    # session 32): the joint stage's first rollouts with -0.5 take the base's GRASP from 90.6 %
+    # to 31.2 % (a 20-step open-loop chunk random-walks the OSC target ~5 mm); -1.5: 68.8 %,
+    # -2.5: 88.3 %. Added after the paper-scale residuals were trained: at -0.5 it is left out
+    # of the manifests (frx.config.LATE_DEFAULTS), so they stay up to date.
+    init_log_std: float = num(-0.5, ge=-10, le=2, doc="initial log std of the residual's Gaussian")
     bank_size: int = num(MISSING, gt=0, le=1_000_000, doc="start states per phase (resampled)")
     warmup_iters: int = num(MISSING, ge=0, le=100_000, doc="critic-only iterations")
     iters: int = num(MISSING, gt=0, le=100_000, doc="joint iterations")

@@ -35,3 +35,29 @@ def test_importing_mjx_prints_no_warp_notice():
     r = subprocess.run([sys.executable, "-c", "import frx.sim.wrench_task"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "warp" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr
+
+
+def test_a_late_key_at_its_default_leaves_what_manifests_record_unchanged():
+    """residual.init_log_std came after the paper-scale residuals were trained (session 32): at
+    its default it is absent from what a manifest records and from a run's resume fingerprint
+    (those artifacts stay up to date); set, it is recorded and the network starts from it."""
+    import jax
+    import jax.numpy as jp
+
+    from frx import build
+
+    cfg = config.load("wrench", ["scale=smoke"])
+    assert "init_log_std" not in config.select(cfg, ["residual"])["residual"]
+    assert build.net_sizes(cfg) == {"lstm": tuple(cfg.residual.lstm),
+                                    "mlp": tuple(cfg.residual.mlp)}
+    low = config.load("wrench", ["scale=smoke", "residual.init_log_std=-2.5"])
+    assert config.select(low, ["residual"])["residual"]["init_log_std"] == -2.5
+    assert build.net_sizes(low)["init_log_std"] == -2.5
+    obs = {"wrist_feat": jp.zeros((1, 1, 2, 2, 64)), "proprio": jp.zeros((1, 1, 8)),
+           "base_action": jp.zeros((1, 1, 7))}
+    for c, want in ((cfg, -0.5), (low, -2.5)):
+        net = build.residual_net(c)
+        params = net.init(jax.random.PRNGKey(0), net.initial_carry(1), obs, jp.ones((1, 1), bool))
+        assert jp.allclose(params["params"]["log_std"], want)
+    with pytest.raises(Exception, match="init_log_std"):
+        config.load("wrench", ["scale=smoke", "residual.init_log_std=5"])

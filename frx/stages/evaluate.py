@@ -270,10 +270,11 @@ def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int,
     return table
 
 
-def residual_net(lstm=(256, 256), mlp=(512, 256, 128)) -> ActorCritic:
+def residual_net(lstm=(256, 256), mlp=(512, 256, 128), init_log_std: float = -0.5) -> ActorCritic:
     from frx.policies.encoder import ResidualTorso
 
-    return ActorCritic(7, torso=ResidualTorso, lstm_sizes=tuple(lstm), mlp_sizes=tuple(mlp))
+    return ActorCritic(7, torso=ResidualTorso, lstm_sizes=tuple(lstm), mlp_sizes=tuple(mlp),
+                       init_log_std=float(init_log_std))
 
 
 def residual_params_like(task: WrenchTask, net: ActorCritic):
