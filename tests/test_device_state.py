@@ -53,8 +53,13 @@ def test_seed_deals_parts_into_carries_that_fit_and_restore_the_run(tmp_path, mo
     home, dev = tmp_path / "home", tmp_path / "dev"
     _run_dir(home)
     monkeypatch.setattr(ds, "PART", 30_000)
+    (home / "run/demos/demos.npz.fingerprint").unlink()  # a run dir made here, not on a device
     dirs = ds.seed(home, dev, first=70_000, each=100_000)
     assert [d.name for d in dirs][:2] == ["seed", "seed2"] and len(dirs) >= 2
+    # The left-out dataset's fingerprint goes instead (the bases made from it stay up to date).
+    from frx.manifest import fingerprint
+    npz = home / "run/demos/demos.npz"
+    assert (home / "run/demos/demos.npz.fingerprint").read_text().strip() == fingerprint(npz)
     for i, d in enumerate(dirs):
         size = sum(p.stat().st_size for p in d.iterdir())
         assert size <= (70_000 if i == 0 else 100_000), (d, size)
@@ -160,6 +165,10 @@ def test_gpu_session_runs_only_run_dir_free_steps_until_every_seed_part_came(tmp
     r = subprocess.run(["bash", "tools/gpu_session.sh"], cwd=repo, env=env,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "seeded run dir from" in r.stdout, r.stdout + r.stderr
+    # Once per machine: a later call on it keeps its (newer) run dir.
+    again = subprocess.run(["bash", "tools/gpu_session.sh"], cwd=repo, env=env,
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and "seeded run dir" not in again.stdout, again.stdout
     here = ds.inventory(dev)
     assert here.pop(ds.DELTA_FILE)[0] == 0  # nothing to send: an empty record of it
     assert here == ds.inventory(home)

@@ -30,7 +30,6 @@ Hand-written because no library moves a directory through two size-capped one-wa
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import json
 import shutil
@@ -136,10 +135,26 @@ def deal(parts: list[tuple[str, bytes]], first: int, each: int) -> list[list[tup
     return carries
 
 
+def record_stand_ins(home: Path) -> list[Path]:
+    """Left-out demo datasets keep their fingerprint beside them (frx.manifest.stand_in), so the
+    bases made from them stay up to date on the device (a run dir that came from a device has
+    them already; one made here may not)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from frx.manifest import record_stand_in, stand_in
+
+    out = []
+    for npz in (home / "run").rglob("demos.npz"):
+        fp = stand_in(npz)
+        if not fp.is_file() or fp.stat().st_mtime < npz.stat().st_mtime:
+            out.append(record_stand_in(npz))
+    return out
+
+
 def seed(home: Path, dev: Path, first: int, each: int) -> list[Path]:
     """Write home's run dir as .device/seed, seed2, ... (old seeds removed) and home.list."""
     if not (home / "run").is_dir():
         raise SystemExit(f"device_state: error: {home / 'run'} is not a run directory")
+    record_stand_ins(home)
     blob = _tar_gz(home, ["run"])
     parts = split_parts(blob, PART)
     listing = "".join(f"{n} {len(d)}\n" for n, d in parts)
@@ -239,11 +254,12 @@ def main(argv: list[str] | None = None) -> None:
             print(unit)
     else:
         merged = merge(a.home, a.parts, a.dev)
-        digest = hashlib.sha256("\n".join(merged).encode()).hexdigest()[:8]
-        print(f"merged {len(merged)} units/files into {a.home} ({digest})")
-        for u in merged:
-            if not u.startswith("run/.done"):
-                print(f"  {u}")
+        cache = [u for u in merged if u.startswith("jaxcache/")]
+        shown = [u for u in merged if u not in cache and not u.startswith("run/.done")]
+        print(f"merged into {a.home}: {len(shown)} units/files, {len(merged) - len(shown) - len(cache)} "
+              f".done marks, {len(cache)} XLA cache entries; {a.dev / INVENTORY} rewritten")
+        for u in shown:
+            print(f"  {u}")
 
 
 if __name__ == "__main__":

@@ -50,11 +50,14 @@ seed_parts() {  # the listed parts in order, from any seed*/ folder, or nothing 
   done < "$list"
   printf '%s\n' "${out[@]}"
 }
-if [ ! -f "$RUN/.done-demos" ]; then
+# Unpacked once per machine ($DEV/.seeded): on a warm machine the run dir is newer than any seed,
+# and a home run dir made outside this driver has no .done-demos mark to tell.
+if [ ! -f "$DEV/.seeded" ] && [ ! -f "$RUN/.done-demos" ]; then
   list=$(ls "$DEV"/seed*/state.parts 2>/dev/null | head -1)
   if [ -n "$list" ]; then
     if parts=$(seed_parts "$list"); then
-      cat $parts | tar -xzf - -C "$DEV" && echo "== seeded run dir from $(echo $parts | wc -w) parts ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
+      cat $parts | tar -xzf - -C "$DEV" && touch "$DEV/.seeded" \
+        && echo "== seeded run dir from $(echo $parts | wc -w) parts ($(ls "$DEV"/jaxcache 2>/dev/null | wc -l) XLA cache entries)"
     else
       SEED_INCOMPLETE=1
       echo "== seed incomplete ($parts of $(wc -l < "$list") listed in state.parts): only run-dir-free steps run; carry the next .device/seedN"
