@@ -9,7 +9,7 @@
 # expert demos = the expert success measurement), base, time-base (demos + base in a scratch run dir: train-base's
 # wall time), ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
-# (the three at once, grouped), backward
+# (the three at once, grouped), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
 # compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
 # to those stages (EVAL_ARGS to base-rows too). SCALE (default paper) and DEADLINE (seconds for the whole call,
@@ -242,6 +242,21 @@ print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") |
     # stages (and residual checkpoints) behind, so the same step in the next call goes on.
     reproduce) rm -f "$RUN/.done-reproduce"; step reproduce "${cli[@]}" reproduce scale=$SCALE run_dir="$RUN" ${RES_ARGS:-} ;;
     backward) step backward "${cli[@]}" backward scale=$SCALE run_dir="$RUN" ;;
+    # Algorithm 1 a piece at a time, for calls planned around the budget: predictorK = boundary
+    # K's terminal states, labels and predictor (no PPO); foresK = phase K's foresight residual.
+    # A residual cut when the machine goes back restarts from 0 on the next one (its checkpoint
+    # is not sent home), so a session's last call can stop at a predictor. Order: predictor2
+    # fores2 predictor1 fores1 (what `backward` does after the constant residuals).
+    predictor1|predictor2) k=${s#predictor}
+          step "$s" bash -c 'set -e; for st in collect-terminals label-rollouts fit-predictor; do
+             python3 -m frx.cli "$st" --phase "$1" scale="$2" run_dir="$0"; done' "$RUN" "$k" "$SCALE" ;;
+    # FORES_MIN (s, default 0): start a foresight residual only with at least that much of the
+    # call left (a session's last call: one it cannot finish would be lost with the machine).
+    fores1|fores2) left=$(( DEADLINE - ($(date +%s) - START) ))
+          if [ ! -f "$RUN/.done-$s" ] && [ "$left" -lt "${FORES_MIN:-0}" ]; then
+            echo "== $s: not started, $left s left < FORES_MIN=${FORES_MIN}"; break; fi
+          step "$s" "${cli[@]}" train-residual --phase "${s#fores}" reward=foresight scale=$SCALE \
+             run_dir="$RUN" ${RES_ARGS:-} ;;
     # eval: EVAL_ARGS may narrow eval.granularities; eval-all then measures the rest (each
     # (method, granularity) result is kept as it lands, so the two share the finished ones).
     eval) step eval "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ;;
