@@ -392,6 +392,20 @@ def test_publish_base_records_the_rows_with_where_they_were_measured(run_dir, tm
     grasp = 100 * ev["success"]["base_chained"]["grasp"][0]
     assert f"| base_chained | {grasp:.1f} ± " in md and "[87.1 ± 1.4]" in md  # ours beside pi0's
     assert "ablate-base` did not run" in md and not (out / "ablation.md").exists()
+    # The time of a timing re-run (gpu_session's time-base) and an ablation made elsewhere.
+    timed, abl = tmp_path / "res", tmp_path / "abl"
+    timed.mkdir()
+    abl.mkdir()
+    (timed / "time_base_manifest.json").write_text(json.dumps({"device": "NVIDIA H200", "code": "abc1234"}))
+    (timed / "time_base_metrics.json").write_text(json.dumps(
+        {"wall_time_s": 101.0, "wall_time_total_s": 123.4, "render_s": 9.0, "policies": {}}))
+    (abl / "ablation.md").write_text("| variant | grasp |\n")
+    s2 = base_report.write(run_dir, tmp_path / "base2", timing_dir=timed, ablation_dir=abl)
+    t = s2["train_base_timing"]
+    assert t["wall_time_s"] == 123.4 and t["device"] == "NVIDIA H200"
+    md2 = (tmp_path / "base2" / "README.md").read_text()
+    assert "`frx train-base` 123 s on NVIDIA H200 (commit abc1234)" in md2
+    assert (tmp_path / "base2" / "ablation.md").read_text() == "| variant | grasp |\n"
     bare = tmp_path / "bare"
     shutil.copytree(run_dir / "base", bare / "base")
     with pytest.raises(errors.Refused, match="eval/metrics.json is missing"):

@@ -7,7 +7,7 @@
 # Steps: bench (4096 envs + bounds), bench-train (train-base step: conv vs matmul form), bench-phases (full vs per-phase contact models), phase-parity
 # (expert per-phase success, full vs phase models, MJX), bench-sizes, bench-dense, demos (paper-scale
 # expert demos = the expert success measurement), base, time-base (demos + base in a scratch run dir: train-base's
-# wall time), ablate (base-recipe variants), base-rows (the
+# wall time), ablate-scratch (the recipe ablation there), ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
 # (the three at once, grouped), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
@@ -133,7 +133,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
-  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base) ;;
+  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base|ablate-scratch) ;;
     *) echo "== $name: not run (seed incomplete)"; return 0 ;; esac; fi
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
   local left=$(( DEADLINE - ($(date +%s) - START) ))
@@ -211,6 +211,14 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
              python3 -m frx.cli train-base scale="$1" run_dir="$R"
              cp "$R/base/metrics.json" "$0/res/time_base_metrics.json"
              cp "$R/base/manifest.json" "$0/res/time_base_manifest.json"' "$DEV" "$SCALE" ;;
+    # ablate-scratch: the recipe ablation (ablate.variants beside the base) in time-base's scratch
+    # run dir (ablate-base reads demos.npz, which the seed leaves out, and demos collected again
+    # here would differ and make the run's bases stale); its tables come home in res/ablate_scratch.
+    ablate-scratch) step ablate-scratch bash -c 'set -e; R="$0/scratch"; test -f "$R/base/manifest.json" \
+             || { echo "ablate-scratch: run time-base first"; exit 2; }
+             python3 -m frx.cli ablate-base scale="$1" run_dir="$R" ${ABLATE_ARGS:-}
+             rm -rf "$0/res/ablate_scratch"; mkdir -p "$0/res/ablate_scratch"
+             find "$R/ablate_base" -maxdepth 1 -type f -exec cp {} "$0/res/ablate_scratch/" \;' "$DEV" "$SCALE" ;;
     demos) step demos "${cli[@]}" collect-demos scale=$SCALE run_dir="$RUN" ${DEMO_ARGS:-} ;;
     base) step base "${cli[@]}" train-base scale=$SCALE run_dir="$RUN" ${BASE_ARGS:-} ;;
     # ablate: base-recipe variants (ablate.variants) side by side, rolled out from the selection starts.

@@ -1,6 +1,7 @@
 """Write a run's base record to results/base/ (issue 16): eval/metrics.json with device, commit
 and command, each policy's recipe and the train-base time, the ablation table, a README.
-    python tools/publish_base.py RUN_DIR [OUT_DIR=results/base] [--command "frx evaluate ..."]"""
+    python tools/publish_base.py RUN_DIR [OUT_DIR=results/base] [--command "frx evaluate ..."]
+        [--timing .device/res] [--ablation .device/res/ablate_scratch]"""
 
 import argparse
 import sys
@@ -16,9 +17,13 @@ if __name__ == "__main__":
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("out_dir", type=Path, nargs="?", default=Path("results/base"))
     ap.add_argument("--command", help="the command that measured the rows (default: from the manifest)")
+    ap.add_argument("--timing", type=Path, help="a folder with time_base_{manifest,metrics}.json "
+                    "(gpu_session's time-base step, in its res/): train-base's wall time")
+    ap.add_argument("--ablation", type=Path, help="a folder with ablation.{md,json} (default: "
+                    "RUN_DIR/ablate_base; gpu_session's ablate-scratch brings one as res/ablate_scratch)")
     a = ap.parse_args()
     try:
-        s = base_report.write(a.run_dir, a.out_dir, a.command)
+        s = base_report.write(a.run_dir, a.out_dir, a.command, a.timing, a.ablation)
     except errors.Refused as e:
         sys.exit(f"publish_base: error: {e}")
     rows = s["success"].get("base_chained", {})

@@ -56,10 +56,26 @@ def summarize(run_dir: Path, command: str | None = None) -> dict:
                            "policies": policies}}
 
 
-def write(run_dir: Path, out_dir: Path, command: str | None = None) -> dict:
-    """results/base/: metrics.json, README.md, and ablation.{md,json} when the run has them."""
+def timing(timing_dir: Path) -> dict:
+    """train-base's wall time from a timing re-run of the recipe (tools/gpu_session.sh
+    `time-base`: demos and train-base in a scratch run dir, its manifest and metrics brought
+    home as time_base_manifest.json / time_base_metrics.json)."""
+    man = _read(Path(timing_dir) / "time_base_manifest.json")
+    met = _read(Path(timing_dir) / "time_base_metrics.json")
+    return {"device": man.get("device", "unknown"), "commit": man.get("code", "unknown"),
+            "wall_time_s": met.get("wall_time_total_s") or met.get("wall_time_s") or man.get("wall_time_s"),
+            "render_s": met.get("render_s"),
+            "steps": {n: (q.get("steps"), q.get("batch")) for n, q in met.get("policies", {}).items()}}
+
+
+def write(run_dir: Path, out_dir: Path, command: str | None = None, timing_dir: Path | None = None,
+          ablation_dir: Path | None = None) -> dict:
+    """results/base/: metrics.json, README.md, and ablation.{md,json} when the run has them (or
+    `ablation_dir` does). `timing_dir`: train-base's time from a timing re-run (`timing`)."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     s = summarize(run_dir, command)
+    if timing_dir is not None:
+        s["train_base_timing"] = timing(timing_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest.write_text_atomic(out_dir / "metrics.json", json.dumps(s, indent=2))
     eps, seeds = s.get("episodes_per_seed"), s.get("seeds")
@@ -92,7 +108,13 @@ def write(run_dir: Path, out_dir: Path, command: str | None = None) -> dict:
         recipe = ", ".join(f"{k}={r[k]}" for k in SHOWN_RECIPE if k in r)
         loss = "-" if p.get("final_loss") is None else f"{p['final_loss']:.3f}"
         lines.append(f"| {name} | {p.get('steps')} x {p.get('batch')} | {recipe} | {loss} |")
-    ablation = run_dir / "ablate_base"
+    if s.get("train_base_timing"):
+        t = s["train_base_timing"]
+        lines += ["", f"Timed again from an empty run directory (tools/gpu_session.sh `time-base`: the "
+                  f"same recipe on demos collected again): `frx train-base` {t['wall_time_s']:.0f} s on "
+                  f"{t['device']} (commit {t['commit']}), compile and frame rendering "
+                  f"({t['render_s']:.0f} s) included."]
+    ablation = Path(ablation_dir) if ablation_dir is not None else run_dir / "ablate_base"
     if (ablation / "ablation.md").exists():
         for f in ("ablation.md", "ablation.json"):
             if (ablation / f).exists():
