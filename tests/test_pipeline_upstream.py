@@ -88,6 +88,30 @@ def test_ablate_base_rows_come_from_the_selection_starts(run_dir):
         assert any(not np.array_equal(x, y) for (_, x), (_, y) in zip(mine, base, strict=True))
 
 
+def test_a_killed_ablation_resumes_its_training(run_dir, tmp_path):
+    """ablate-base checkpoints each variant group as train-base does: killed after a checkpoint,
+    the next run goes on from it (a paper-scale ablation outlasts a 10-minute device call), and
+    a finished group's checkpoint is removed."""
+    run = _upstream_copy(run_dir, tmp_path / "abl", ("demos",))
+    args = ["ablate-base", "--config", "wrench", f"run_dir={run}", "scale=smoke", "ablate.phases=[1]",
+            "ablate.include_base=false", "ablate.variants=[{name:plain,ema:0.0}]", "base.checkpoint_every=1"]
+    ckpt = run / "ablate_base" / "ckpt" / "group_0"
+    p = subprocess.Popen([sys.executable, "-m", "frx.cli", *args], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    while p.poll() is None and _chunks_done(ckpt) < 2:
+        time.sleep(0.02)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = _chunks_done(ckpt)
+    assert p.returncode == -signal.SIGKILL and 2 <= done < 6, (p.returncode, done)
+    r = subprocess.run([sys.executable, "-m", "frx.cli", *args], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"resumed from {ckpt} at step {2 * done} of 12" in r.stdout + r.stderr
+    assert not ckpt.exists()
+    a = json.loads((run / "ablate_base" / "ablation.json").read_text())
+    assert set(a["success"]) == {"plain"}
+
+
 def test_sigkill_three_times_then_resume_is_bit_identical(run_dir, tmp_path):
     """A real SIGKILL, three times, of a stage whose checkpoints come fast (train-base: one every
     2 steps here, 6 chunks), anywhere inside a chunk or a checkpoint write; the resumed run ends

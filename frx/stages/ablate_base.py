@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -38,22 +39,29 @@ def variant_recipes(base: tb.Recipe, variants: dict) -> dict[str, tb.Recipe]:
 
 
 def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.Recipe], seed: int,
-                    phases: tuple[int, ...]):
+                    phases: tuple[int, ...], ckpt_dir: Path | None = None, chunk: int = 250,
+                    ckpt_every: int = 8):
     """{variant: {phase: variables}}, {variant: {phase: final loss}}, {variant: {phase:
-    sampled-chunk error on its training frames}}, training seconds."""
+    sampled-chunk error on its training frames}}, training seconds. With `ckpt_dir` each group's
+    training state is checkpointed there (train_group's), so an ablation cut at a device call's
+    limit resumes in the next call instead of starting over; removed once the group is done."""
     arrays = tb.demo_arrays(demos)
     table, rows = tb.frame_table(demos, policies=phases)
     frames = tb.prerender(task, arrays, table["t"], table["ep"])
     shared = lambda r: (r.steps, r.batch, r.lr, r.warmup)  # noqa: E731
     params, losses, errors, t0 = {}, {}, {}, time.time()
     P = len(phases)
-    for key in dict.fromkeys(shared(r) for r in recipes.values()):
+    for gi, key in enumerate(dict.fromkeys(shared(r) for r in recipes.values())):
         names = [v for v, r in recipes.items() if shared(r) == key]
         group = tb.Group([f"{v}/phase_{k + 1}" for v in names for k in phases],
                          np.array([k for _ in names for k in phases]),
                          [rows[i] for _ in names for i in range(P)],
                          [recipes[v] for v in names for _ in phases])
-        saved, metrics, _ = tb.train_group(flow, arrays, table, frames, group, seed)
+        ckpt = None if ckpt_dir is None else ckpt_dir / f"group_{gi}"
+        saved, metrics, _ = tb.train_group(flow, arrays, table, frames, group, seed, chunk=chunk, ckpt=ckpt,
+                                           ckpt_every=ckpt_every)
+        if ckpt is not None:
+            shutil.rmtree(ckpt, ignore_errors=True)
         for i, v in enumerate(names):
             params[v] = {k: saved[P * i + j] for j, k in enumerate(phases)}
             losses[v] = {k: metrics[P * i + j]["final_loss"] for j, k in enumerate(phases)}
@@ -128,7 +136,9 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
                           "errors": err}
     recipes = variant_recipes(recipe, variants)
     if recipes:
-        trained, losses, errors, t_train = _train_variants(flow, demos, task, recipes, int(cfg.seed), phases)
+        trained, losses, errors, t_train = _train_variants(
+            flow, demos, task, recipes, int(cfg.seed), phases, ckpt_dir=out_dir / "ckpt",
+            chunk=int(cfg.base.chunk), ckpt_every=int(cfg.base.checkpoint_every))
         for v in recipes:
             rows[v] = {"params": trained[v], "overrides": dict(variants[v] or {}), "losses": losses[v],
                        "errors": errors[v]}
