@@ -341,7 +341,9 @@ def test_evaluate(run_dir, tmp_path):
     assert "| foresight |" in r.stdout and "Table III" in r.stdout
     # Each (method, granularity) result was kept as it landed; a re-run measures nothing again.
     kept = json.loads((run_dir / "eval" / "partial.json").read_text())
+    spent = kept.pop("_elapsed_s")  # what the invocations so far took: a cut call's time is kept
     assert sum(len(v["results"]) for v in kept.values()) == 1 + 3 * 6
+    assert 0 < spent <= m["wall_time_total_s"]
     _frx("evaluate", f"run_dir={run_dir}")
     assert json.loads((run_dir / "eval" / "metrics.json").read_text())["success"] == m["success"]
     # Success rates do not depend on the predictors: with one predictor gone (as before backward
@@ -355,6 +357,7 @@ def test_evaluate(run_dir, tmp_path):
     again = json.loads((copy / "eval" / "metrics.json").read_text())
     assert (copy / "eval" / "partial.json").read_bytes() == before
     assert again["success"] == m["success"]
+    assert again["wall_time_total_s"] > spent  # the earlier invocations' time, and this one's
     assert all(set(v) == {"grasp"} for v in again["terminal_score"].values())
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -249,11 +250,12 @@ def terminal_score(task: WrenchTask, scorer, arrays: dict[str, np.ndarray]) -> f
 
 
 def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int,
-          scores: dict[str, dict] | None = None) -> str:
+          scores: dict[str, dict] | None = None, wall_time_total_s: float | None = None) -> str:
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "metrics.json").write_text(json.dumps(
-        {"episodes_per_seed": episodes, "seeds": seeds, "success": results,
-         "terminal_score": scores or {}}, indent=2))
+    doc = {"episodes_per_seed": episodes, "seeds": seeds, "success": results, "terminal_score": scores or {}}
+    if wall_time_total_s is not None:
+        doc["wall_time_total_s"] = wall_time_total_s
+    (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2))
     cols = list(GRANULARITIES)
     lines = ["| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for m, r in results.items():
@@ -268,6 +270,9 @@ def write(results: dict[str, dict], out_dir: Path, episodes: int, seeds: int,
                             for m, v in scores.items()))
     (out_dir / "table.md").write_text(table)
     return table
+
+
+ELAPSED = "_elapsed_s"  # partial.json's record of the time earlier invocations spent
 
 
 def residual_net(lstm=(256, 256), mlp=(512, 256, 128), init_log_std: float = -0.5) -> ActorCritic:
@@ -314,6 +319,7 @@ def stage(job) -> dict:
     from frx.stages import fit_predictor
     from frx.stages import methods as m
 
+    t_start = time.time()
     cfg, run_dir, task = job.cfg, job.run_dir, job.task
     policy, bases = m.load_bases(task, build.flow_config(cfg), run_dir)
     banks = banks_from(run_dir)
@@ -379,6 +385,10 @@ def stage(job) -> dict:
         kept = json.loads(partial.read_text()) if partial.exists() and not job.force else {}
     except json.JSONDecodeError:
         kept = {}
+    # Time spent by earlier invocations whose results are kept (a call cut at its limit), so the
+    # stage's time across calls is on record (`wall_time_total_s`; the report adds it up).
+    prior = kept.pop(ELAPSED, 0.0)
+    prior = float(prior) if isinstance(prior, (int, float)) else 0.0
     results, scores = {}, {}
     bar = tqdm(total=sum(len(g) for _, g, _ in methods.values()), desc="evaluate", unit="granularity")
     for name, (method, grans, inputs) in methods.items():
@@ -394,7 +404,7 @@ def stage(job) -> dict:
                 state_io.save_arrays(term(g), terminal)
             entry["results"][g] = res
             partial.parent.mkdir(parents=True, exist_ok=True)
-            manifest.write_text_atomic(partial, json.dumps(kept))
+            manifest.write_text_atomic(partial, json.dumps({**kept, ELAPSED: prior + time.time() - t_start}))
             bar.set_postfix_str(f"{name}/{g} {100 * res[0]:.1f}%")
             bar.update(1)
         done = {g: r for g, r in entry["results"].items() if g in grans
@@ -406,5 +416,5 @@ def stage(job) -> dict:
             scores[name] = {g: terminal_score(task, scorers[g], state_io.load(term(g)))
                             for g in scorers if g in grans}
     bar.close()
-    print(write(results, job.out, episodes, seeds, scores))
+    print(write(results, job.out, episodes, seeds, scores, prior + time.time() - t_start))
     return {}
