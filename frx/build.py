@@ -68,8 +68,10 @@ def net_sizes(cfg: Any) -> dict:
     """The residual network's layer sizes (and its initial log std where it is not the original
     -0.5: these are also what a residual run's resume fingerprint holds, so runs made before
     the key existed keep theirs)."""
+    from frx.config import LATE_DEFAULTS
+
     out = {"lstm": tuple(int(x) for x in cfg.residual.lstm), "mlp": tuple(int(x) for x in cfg.residual.mlp)}
-    if float(cfg.residual.init_log_std) != -0.5:
+    if float(cfg.residual.init_log_std) != LATE_DEFAULTS["residual.init_log_std"]:
         out["init_log_std"] = float(cfg.residual.init_log_std)
     return out
 
