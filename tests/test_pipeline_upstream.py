@@ -90,12 +90,15 @@ def test_ablate_base_rows_come_from_the_selection_starts(run_dir):
 
 def test_a_killed_ablation_resumes_its_training(run_dir, tmp_path):
     """ablate-base checkpoints each variant group as train-base does: killed after a checkpoint,
-    the next run goes on from it (a paper-scale ablation outlasts a 10-minute device call), and
-    a finished group's checkpoint is removed."""
+    the next run goes on from it (a paper-scale ablation outlasts a 10-minute device call);
+    killed again once the group is trained (in its rollouts), the third run loads the trained
+    policies instead of training them again; the checkpoints are removed once the table is
+    written."""
     run = _upstream_copy(run_dir, tmp_path / "abl", ("demos",))
     args = ["ablate-base", "--config", "wrench", f"run_dir={run}", "scale=smoke", "ablate.phases=[1]",
             "ablate.include_base=false", "ablate.variants=[{name:plain,ema:0.0}]", "base.checkpoint_every=1"]
     ckpt = run / "ablate_base" / "ckpt" / "group_0"
+    trained = run / "ablate_base" / "ckpt" / "group_0_trained" / checkpoints.SIDECAR
     p = subprocess.Popen([sys.executable, "-m", "frx.cli", *args], stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
     while p.poll() is None and _chunks_done(ckpt) < 2:
@@ -104,12 +107,23 @@ def test_a_killed_ablation_resumes_its_training(run_dir, tmp_path):
     p.wait()
     done = _chunks_done(ckpt)
     assert p.returncode == -signal.SIGKILL and 2 <= done < 6, (p.returncode, done)
+    log = tmp_path / "second.log"
+    with open(log, "w") as f:
+        p = subprocess.Popen([sys.executable, "-m", "frx.cli", *args], stdout=f, stderr=subprocess.STDOUT)
+        while p.poll() is None and not trained.exists():
+            time.sleep(0.02)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    assert p.returncode == -signal.SIGKILL, log.read_text()[-2000:]
+    assert f"resumed from {ckpt} at step {2 * done} of 12" in log.read_text()
+    assert not ckpt.exists() and not (run / "ablate_base" / "ablation.json").exists()
     r = subprocess.run([sys.executable, "-m", "frx.cli", *args], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert f"resumed from {ckpt} at step {2 * done} of 12" in r.stdout + r.stderr
-    assert not ckpt.exists()
+    out = r.stdout + r.stderr
+    assert f"plain/phase_1 trained earlier, loaded from {trained.parent}" in out and "resumed from" not in out
+    assert not (run / "ablate_base" / "ckpt").exists()
     a = json.loads((run / "ablate_base" / "ablation.json").read_text())
-    assert set(a["success"]) == {"plain"}
+    assert set(a["success"]) == {"plain"} and np.isfinite(a["success"]["plain"]["final_loss"][0])
 
 
 def test_sigkill_three_times_then_resume_is_bit_identical(run_dir, tmp_path):

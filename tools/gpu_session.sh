@@ -214,8 +214,12 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     # ablate-scratch: the recipe ablation (ablate.variants beside the base) in time-base's scratch
     # run dir (ablate-base reads demos.npz, which the seed leaves out, and demos collected again
     # here would differ and make the run's bases stale); its tables come home in res/ablate_scratch.
-    ablate-scratch) step ablate-scratch bash -c 'set -e; R="$0/scratch"; test -f "$R/base/manifest.json" \
-             || { echo "ablate-scratch: run time-base first"; exit 2; }
+    # On a machine where time-base did not run (its .done mark came home with the run dir) the
+    # scratch's demos and base are made first (~4 min at paper scale); each stage skips what is
+    # done, and ablate-base keeps its trained variants, so a cut call resumes on the same machine.
+    ablate-scratch) step ablate-scratch bash -c 'set -e; R="$0/scratch"
+             python3 -m frx.cli collect-demos scale="$1" run_dir="$R"
+             python3 -m frx.cli train-base scale="$1" run_dir="$R"
              python3 -m frx.cli ablate-base scale="$1" run_dir="$R" ${ABLATE_ARGS:-}
              rm -rf "$0/res/ablate_scratch"; mkdir -p "$0/res/ablate_scratch"
              find "$R/ablate_base" -maxdepth 1 -type f -exec cp {} "$0/res/ablate_scratch/" \;' "$DEV" "$SCALE" ;;

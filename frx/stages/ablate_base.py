@@ -19,6 +19,7 @@ import dataclasses
 import json
 import shutil
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,10 @@ def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.R
     """{variant: {phase: variables}}, {variant: {phase: final loss}}, {variant: {phase:
     sampled-chunk error on its training frames}}, training seconds. With `ckpt_dir` each group's
     training state is checkpointed there (train_group's), so an ablation cut at a device call's
-    limit resumes in the next call instead of starting over; removed once the group is done."""
+    limit resumes in the next call instead of starting over. A finished group's policies are
+    saved there too (`group_<i>_trained`, with what they were trained on), so a call cut later,
+    in the chunk errors or the rollouts, does not train them again; `run` removes `ckpt_dir`
+    once the ablation is written."""
     arrays = tb.demo_arrays(demos)
     table, rows = tb.frame_table(demos, policies=phases)
     frames = tb.prerender(task, arrays, table["t"], table["ep"])
@@ -58,13 +62,28 @@ def _train_variants(flow, demos: dict, task: WrenchTask, recipes: dict[str, tb.R
                          [rows[i] for _ in names for i in range(P)],
                          [recipes[v] for v in names for _ in phases])
         ckpt = None if ckpt_dir is None else ckpt_dir / f"group_{gi}"
-        saved, metrics, _ = tb.train_group(flow, arrays, table, frames, group, seed, chunk=chunk, ckpt=ckpt,
-                                           ckpt_every=ckpt_every)
-        if ckpt is not None:
-            shutil.rmtree(ckpt, ignore_errors=True)
+        trained = None if ckpt_dir is None else ckpt_dir / f"group_{gi}_trained"
+        # What the saved policies must have been trained on to be reused: the same policies,
+        # recipes and seed, on the same demonstration steps and actions.
+        ident = {"names": group.names, "recipes": [dataclasses.asdict(r) for r in group.recipes],
+                 "seed": seed, "chunk": chunk,
+                 "demos": zlib.crc32(np.asarray(table["t"]).tobytes() + np.asarray(table["ep"]).tobytes()
+                                     + np.ascontiguousarray(demos["action"]).tobytes())}
+        meta = checkpoints.load_meta(trained) if trained is not None else None
+        if meta is not None and meta.get("ident") == ident:
+            saved = checkpoints.load(trained, [tb.variables_like(task, flow)] * len(group.names))
+            final = meta["final_loss"]
+            print(f"ablate-base: {'+'.join(group.names)} trained earlier, loaded from {trained}", flush=True)
+        else:
+            saved, metrics, _ = tb.train_group(flow, arrays, table, frames, group, seed, chunk=chunk,
+                                               ckpt=ckpt, ckpt_every=ckpt_every)
+            final = [m["final_loss"] for m in metrics]
+            if trained is not None:
+                checkpoints.save(trained, saved, {"ident": ident, "final_loss": final})
+                shutil.rmtree(ckpt, ignore_errors=True)
         for i, v in enumerate(names):
             params[v] = {k: saved[P * i + j] for j, k in enumerate(phases)}
-            losses[v] = {k: metrics[P * i + j]["final_loss"] for j, k in enumerate(phases)}
+            losses[v] = {k: final[P * i + j] for j, k in enumerate(phases)}
     t_train = time.time() - t0
     policy = tb.make_policy(flow)
     for v in recipes:
@@ -182,6 +201,7 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
                                          "mean of 4 draws against the demo chunk on the policy's own "
                                          "training frames, per phase, in action units "
                                          "(`train_base.chunk_error`).\n")
+    shutil.rmtree(out_dir / "ckpt", ignore_errors=True)  # written: nothing left to resume
     return out
 
 

@@ -445,7 +445,11 @@ def load_policy(task: WrenchTask, flow: FlowConfig, path: Path, which: str = "pa
     """(policy, variables) of a trained base, restored onto the structure of a fresh init
     (`which="params_raw"`: its weights without EMA)."""
     policy = make_policy(flow)
+    return policy, checkpoints.load(path / which, variables_like(task, flow))
+
+
+def variables_like(task: WrenchTask, flow: FlowConfig):
+    """The structure (shapes and dtypes, no values) of a base policy's saved variables."""
     hw = (1, task.camera_config.height, task.camera_config.width, 3)
     obs = {"third": jp.zeros(hw, jp.uint8), "wrist": jp.zeros(hw, jp.uint8), "proprio": jp.zeros((1, 8))}
-    like = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
-    return policy, checkpoints.load(path / which, like)
+    return jax.eval_shape(make_policy(flow).init, jax.random.PRNGKey(0), obs)
