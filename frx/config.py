@@ -156,7 +156,7 @@ def validate(cfg: DictConfig) -> None:
 # Keys added after run directories had been made without them: at these values they are left
 # out of what `select` returns (what manifests record and hash), so those artifacts stay up to
 # date; any other value is recorded, and makes them stale as a change should.
-LATE_DEFAULTS = {"residual.init_log_std": -0.5}
+LATE_DEFAULTS = {"residual.init_log_std": -0.5, "foresight.terminal_noise": 0.0}
 
 
 def _drop_late_defaults(key: str, value):
@@ -184,6 +184,8 @@ def select(cfg: DictConfig, keys: list[str]) -> dict:
             continue
         v = OmegaConf.select(cfg, k)
         v = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+        if k in LATE_DEFAULTS and v == LATE_DEFAULTS[k]:
+            continue  # a late key named on its own, at its old value: recorded as before it existed
         out[k] = _drop_late_defaults(k, v)
     return out
 

@@ -193,6 +193,14 @@ class Foresight:
     batch: int = num(2048, gt=0, le=MAX_ENVS, doc="collect-terminals episodes per batch (= eval E x S)")
     max_batches: int = num(64, gt=0, le=1_000_000, doc="give up after this many batches")
     top_up_with_expert: bool = False  # fill a shortfall with expert boundary states (smoke only)
+    # > 0: collect-terminals runs the base under a zero-mean residual of this std (a = base +
+    # alpha * std * eps), the exploration a residual starts its RL with (exp(init_log_std) =
+    # 0.607). Measured (NOTES.md, session 33): the constant GRASP residual grasps 93.8 +- 1.8 mm
+    # along the handle where the deterministic base grasps 90.3 +- 0.8, so a predictor fitted on
+    # the base's terminals never sees the grasps it must score; under noise 0.607 the base's
+    # successful grasps span 81.6-100.6 mm (p10-p90). 0: the base alone (Algorithm 2 as written).
+    terminal_noise: float = num(0.0, ge=0, le=10, doc="std of a zero-mean residual on the base "
+                                "in collect-terminals (0: the base alone)")
     k_rep: int = num(5, gt=0, le=100, doc="label rollouts per terminal state")
     label_batch: int = num(2048, gt=0, le=MAX_ENVS, doc="label-rollouts envs per batch (= eval E x S)")
     epochs: int = num(20, gt=0, le=10_000)

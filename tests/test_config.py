@@ -61,3 +61,19 @@ def test_a_late_key_at_its_default_leaves_what_manifests_record_unchanged():
         assert jp.allclose(params["params"]["log_std"], want)
     with pytest.raises(Exception, match="init_log_std"):
         config.load("wrench", ["scale=smoke", "residual.init_log_std=5"])
+
+
+def test_a_late_key_named_on_its_own_is_recorded_only_off_its_default():
+    """foresight.terminal_noise (session 33) is one of collect-terminals' own keys: at 0 its
+    manifests record what they did before it existed; set, it is recorded."""
+    from frx.pipeline import STAGES
+
+    keys = list(STAGES["collect-terminals"].keys)
+    assert "foresight.terminal_noise" in keys
+    cfg = config.load("wrench", ["scale=smoke"])
+    assert "foresight.terminal_noise" not in config.select(cfg, keys)
+    assert config.select(cfg, ["foresight"])["foresight"].keys() == \
+        {f for f in cfg.foresight if f != "terminal_noise"}
+    noisy = config.load("wrench", ["scale=smoke", "foresight.terminal_noise=0.6"])
+    assert config.select(noisy, keys)["foresight.terminal_noise"] == 0.6
+    assert config.select(noisy, ["foresight"])["foresight"]["terminal_noise"] == 0.6

@@ -67,3 +67,30 @@ def test_kept_terminal_states_score_as_the_live_ones(task, tmp_path):
     assert ev.terminal_score(task, scorer, kept) == pytest.approx(want, rel=1e-6)
     kept["success"] = np.zeros(4, bool)
     assert ev.terminal_score(task, scorer, kept) is None
+
+
+def test_residual_noise_is_exactly_off_at_zero_and_explores_each_env_apart(smoke_upstream):
+    """Method.residual_noise (collect-terminals' foresight.terminal_noise): at 0 a zero residual
+    rolls out exactly the base (bit for bit); at 0.6 two envs from one start state end apart
+    (each draws its own noise), where the base alone takes both to the same final state."""
+    from frx import build, config
+    from frx.stages.methods import chained, rollout_parts, zero_residual
+
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={smoke_upstream}"])
+    task = build.contact_task(cfg, GRASP)
+    bases, net, make_rollout = rollout_parts(cfg, task, smoke_upstream)
+    rollout = make_rollout(int(cfg.foresight.batch))  # collect-terminals' program
+    n = int(cfg.foresight.batch)
+    st = task.batched.reset(jp.stack([jax.random.PRNGKey(3)] * n))
+    st = st.replace(final_phase=jp.zeros(n, jp.int32))
+    key = jax.random.PRNGKey(4)
+    explore = chained(bases, (zero_residual(task, net),) * 3, task, net)
+    base = rollout(chained(bases, None, task, net), st, key).final
+    quiet = rollout(explore._replace(residual_noise=np.float32(0.0)), st, key).final
+    noisy = rollout(explore._replace(residual_noise=np.float32(0.6)), st, key).final
+    hand = lambda s: np.asarray(s.data.qpos)[:, task.idx.hand_qpos:task.idx.hand_qpos + 3]  # noqa: E731
+    assert np.asarray(base.data.qpos).tobytes() == np.asarray(quiet.data.qpos).tobytes()
+    assert np.array_equal(hand(base)[0], hand(base)[1])
+    assert np.isfinite(hand(noisy)).all()
+    assert np.abs(hand(noisy)[0] - hand(noisy)[1]).max() > 1e-4, hand(noisy)
+    assert np.abs(hand(noisy) - hand(base)).max() > 1e-4

@@ -116,7 +116,9 @@ def test_a_killed_ablation_resumes_its_training(run_dir, tmp_path):
         p.wait()
     assert p.returncode == -signal.SIGKILL, log.read_text()[-2000:]
     assert f"resumed from {ckpt} at step {2 * done} of 12" in log.read_text()
-    assert not ckpt.exists() and not (run / "ablate_base" / "ablation.json").exists()
+    # (the training checkpoint goes right after the trained group is saved: a kill between the
+    # two leaves both, and the next run still loads the trained group)
+    assert not (run / "ablate_base" / "ablation.json").exists()
     r = subprocess.run([sys.executable, "-m", "frx.cli", *args], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     out = r.stdout + r.stderr

@@ -12,7 +12,7 @@
 # (the three at once, grouped), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
 # compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
-# to those stages (EVAL_ARGS to base-rows too). SCALE (default paper) and DEADLINE (seconds for the whole call,
+# to those stages (EVAL_ARGS to base-rows too); ALG_ARGS to every Algorithm 1 step and evaluate. SCALE (default paper) and DEADLINE (seconds for the whole call,
 # default 570) are read from the environment.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}
@@ -149,6 +149,7 @@ step() {
   return "$rc"
 }
 cli=(python3 -m frx.cli)
+ALG_TAG=${ALG_ARGS:+-$(printf '%s' "$ALG_ARGS" | md5sum | cut -c1-8)}
 for s in "$@"; do
   case $s in
     # Each bench program compiles for ~50 s on an H100: keep the list short.
@@ -253,27 +254,31 @@ print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") |
     # reproduce: the whole `make reproduce` in one process; a call cut at DEADLINE leaves finished
     # stages (and residual checkpoints) behind, so the same step in the next call goes on.
     reproduce) rm -f "$RUN/.done-reproduce"; step reproduce "${cli[@]}" reproduce scale=$SCALE run_dir="$RUN" ${RES_ARGS:-} ;;
-    backward) step backward "${cli[@]}" backward scale=$SCALE run_dir="$RUN" ;;
+    backward) step "backward$ALG_TAG" "${cli[@]}" backward scale=$SCALE run_dir="$RUN" ${ALG_ARGS:-} ;;
     # Algorithm 1 a piece at a time, for calls planned around the budget: predictorK = boundary
     # K's terminal states, labels and predictor (no PPO); foresK = phase K's foresight residual.
     # A residual cut when the machine goes back restarts from 0 on the next one (its checkpoint
     # is not sent home), so a session's last call can stop at a predictor. Order: predictor2
     # fores2 predictor1 fores1 (what `backward` does after the constant residuals).
+    # ALG_ARGS: overrides for every Algorithm 1 stage and evaluate (e.g.
+    # foresight.terminal_noise=0.223); with it set, these steps' .done marks carry its hash, so a
+    # run dir finished with other settings is not skipped as done (the stages themselves redo
+    # what the overrides make stale).
     predictor1|predictor2) k=${s#predictor}
-          step "$s" bash -c 'set -e; for st in collect-terminals label-rollouts fit-predictor; do
-             python3 -m frx.cli "$st" --phase "$1" scale="$2" run_dir="$0"; done' "$RUN" "$k" "$SCALE" ;;
+          step "$s$ALG_TAG" bash -c 'set -e; for st in collect-terminals label-rollouts fit-predictor; do
+             python3 -m frx.cli "$st" --phase "$1" scale="$2" run_dir="$0" ${ALG_ARGS:-}; done' "$RUN" "$k" "$SCALE" ;;
     # FORES_MIN (s, default 0): start a foresight residual only with at least that much of the
     # call left (a session's last call: one it cannot finish would be lost with the machine).
     fores1|fores2) left=$(( DEADLINE - ($(date +%s) - START) ))
-          if [ ! -f "$RUN/.done-$s" ] && [ "$left" -lt "${FORES_MIN:-0}" ]; then
+          if [ ! -f "$RUN/.done-$s$ALG_TAG" ] && [ "$left" -lt "${FORES_MIN:-0}" ]; then
             echo "== $s: not started, $left s left < FORES_MIN=${FORES_MIN}"; break; fi
-          step "$s" "${cli[@]}" train-residual --phase "${s#fores}" reward=foresight scale=$SCALE \
-             run_dir="$RUN" ${RES_ARGS:-} ;;
+          step "$s$ALG_TAG" "${cli[@]}" train-residual --phase "${s#fores}" reward=foresight scale=$SCALE \
+             run_dir="$RUN" ${RES_ARGS:-} ${ALG_ARGS:-} ;;
     # eval: EVAL_ARGS may narrow eval.granularities; eval-all then measures the rest (each
     # (method, granularity) result is kept as it lands, so the two share the finished ones).
-    eval) step eval "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ;;
-    eval2) step eval2 "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ;;
-    eval-all) step eval-all "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ;;
+    eval) step "eval$ALG_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ${ALG_ARGS:-} ;;
+    eval2) step "eval2$ALG_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ${ALG_ARGS:-} ;;
+    eval-all) step "eval-all$ALG_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${ALG_ARGS:-} ;;
     coupling) step coupling "${cli[@]}" coupling scale=$SCALE run_dir="$RUN" ;;
     *) echo "unknown step $s"; exit 2 ;;
   esac || break

@@ -1,4 +1,5 @@
-"""collect-terminals: successful terminal states of the base policy pi_k^0 (no residual).
+"""collect-terminals: successful terminal states of the base policy pi_k^0 (no residual; with
+`foresight.terminal_noise` > 0, the base under a zero-mean residual's exploration noise).
 
 From phase-k start states (the expert's bank) the chained bases run until beta_k or the phase
 horizon; the successes are kept with both camera images of their terminal state (Algorithm 2,
@@ -25,7 +26,7 @@ SEED_OFFSET = 2_000_029  # start/rollout keys of this stage, apart from training
 
 
 def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, batch: int, seed: int,
-        out_dir: Path, max_batches: int = 64, top_up: dict | None = None) -> dict:
+        out_dir: Path, max_batches: int = 64, top_up: dict | None = None, noise: float = 0.0) -> dict:
     """phase: 0-based. Rolls batches of `batch` episodes until `keep` successes (or max_batches).
 
     `top_up` (smoke scale only, where the bases are barely trained): fill a shortfall with the
@@ -76,7 +77,7 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     state_io.save_arrays(out_dir / "images.npz", {"third": cat(third), "wrist": cat(wrist)})
     metrics = {"phase": phase + 1, "kept": min(successes, keep), "wanted": keep, "attempts": attempts,
                "base_success_rate": (successes - from_expert) / attempts, "from_expert": from_expert,
-               "nan_resets": nan_resets,
+               "nan_resets": nan_resets, "terminal_noise": noise,
                "wall_time_s": time.time() - t0}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
@@ -86,17 +87,22 @@ def stage(job) -> dict:
     """`frx collect-terminals` (frx.pipeline), k < K: the chained bases, no residual."""
     from frx import build
     from frx.pipeline import bank
-    from frx.stages.methods import chained, rollout_parts
+    from frx.stages.methods import chained, rollout_parts, zero_residual
 
     k, f = job.k, job.cfg.foresight
     task = build.contact_task(job.cfg, k - 1)  # its rollouts end with phase k
     bases, net, make_rollout = rollout_parts(job.cfg, task, job.run_dir)
     top_up = state_io.load(job.path(bank(k + 1))) if f.top_up_with_expert else None
     starts = state_io.load(job.path(bank(k)))
-    m = run(task, make_rollout(int(f.batch)), chained(bases, None, task, net), starts, k - 1,
+    method = chained(bases, None, task, net)
+    if float(f.terminal_noise) > 0:  # the base under a zero-mean residual's exploration noise
+        method = chained(bases, (zero_residual(task, net),) * 3, task, net)._replace(
+            residual_noise=np.float32(f.terminal_noise))
+    m = run(task, make_rollout(int(f.batch)), method, starts, k - 1,
             int(f.terminals), int(f.batch), int(job.cfg.seed), job.out,
-            max_batches=int(f.max_batches), top_up=top_up)
+            max_batches=int(f.max_batches), top_up=top_up, noise=float(f.terminal_noise))
     print(f"collect-terminals phase {k}: kept {m['kept']} of {m['wanted']} "
           f"(base success {m['base_success_rate']:.3f} over {m['attempts']} episodes"
+          + (f", residual noise {m['terminal_noise']}" if m["terminal_noise"] else "")
           + (f", {m['from_expert']} expert states topped up" if m["from_expert"] else "") + ")")
     return m

@@ -43,6 +43,10 @@ class Method(NamedTuple):
     residual_params: tuple
     trunk_params: tuple
     use_residual: jax.Array  # bool
+    # Std of Gaussian noise added to the residual's mean (its own key stream; 0: exactly the
+    # mean). collect-terminals' `foresight.terminal_noise`: the base under a zero-mean residual
+    # explores as a residual does before it has learned (NOTES.md, session 33).
+    residual_noise: Any = np.float32(0.0)
 
 
 class Outcome(NamedTuple):
@@ -104,6 +108,7 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
                 res.append(mean[0])
                 new_carries.append(c)
             res = jp.take_along_axis(jp.stack(res), es.phase[None, :, None], 0)[0]
+            res = res + method.residual_noise * jax.random.normal(jax.random.fold_in(key, 0x5EED), res.shape)
             return action + alpha * res, tuple(new_carries)
 
         out, carries = jax.lax.cond(method.use_residual, with_residual, lambda c: (action, c), carries)

@@ -47,8 +47,9 @@ def rows(run_dir: Path, conf=None) -> list[dict]:
                     why.append(f"input {up} is stale")
             if conf is not None:
                 made = m.get("config", {})
-                # keys the stage records now that this manifest predates (e.g. `scene`)
-                why += [f"config {k}: not recorded" for k in pipeline.STAGES[node.stage].keys
+                # keys the stage records now that this manifest predates (e.g. `scene`); a key
+                # added later is not recorded at its old value (config.LATE_DEFAULTS)
+                why += [f"config {k}: not recorded" for k in conf(list(pipeline.STAGES[node.stage].keys))
                         if k not in made]
                 now = conf(list(made))
                 # A stage's phase and reward come from its command, not from the shared config.
