@@ -26,7 +26,7 @@ SEED_OFFSET = 2_000_029  # start/rollout keys of this stage, apart from training
 
 
 def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, batch: int, seed: int,
-        out_dir: Path, max_batches: int = 64, top_up: dict | None = None, noise: float = 0.0) -> dict:
+        out_dir: Path, max_batches: int = 64, top_up: dict | None = None) -> dict:
     """phase: 0-based. Rolls batches of `batch` episodes until `keep` successes (or max_batches).
 
     `top_up` (smoke scale only, where the bases are barely trained): fill a shortfall with the
@@ -77,7 +77,7 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     state_io.save_arrays(out_dir / "images.npz", {"third": cat(third), "wrist": cat(wrist)})
     metrics = {"phase": phase + 1, "kept": min(successes, keep), "wanted": keep, "attempts": attempts,
                "base_success_rate": (successes - from_expert) / attempts, "from_expert": from_expert,
-               "nan_resets": nan_resets, "terminal_noise": noise,
+               "nan_resets": nan_resets, "terminal_noise": float(method.residual_noise),
                "wall_time_s": time.time() - t0}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
@@ -100,7 +100,7 @@ def stage(job) -> dict:
             residual_noise=np.float32(f.terminal_noise))
     m = run(task, make_rollout(int(f.batch)), method, starts, k - 1,
             int(f.terminals), int(f.batch), int(job.cfg.seed), job.out,
-            max_batches=int(f.max_batches), top_up=top_up, noise=float(f.terminal_noise))
+            max_batches=int(f.max_batches), top_up=top_up)
     print(f"collect-terminals phase {k}: kept {m['kept']} of {m['wanted']} "
           f"(base success {m['base_success_rate']:.3f} over {m['attempts']} episodes"
           + (f", residual noise {m['terminal_noise']}" if m["terminal_noise"] else "")
