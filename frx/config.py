@@ -156,7 +156,8 @@ def validate(cfg: DictConfig) -> None:
 # Keys added after run directories had been made without them: at these values they are left
 # out of what `select` returns (what manifests record and hash), so those artifacts stay up to
 # date; any other value is recorded, and makes them stale as a change should.
-LATE_DEFAULTS = {"residual.init_log_std": -0.5, "foresight.terminal_noise": 0.0}
+LATE_DEFAULTS = {"residual.init_log_std": -0.5, "foresight.terminal_noise": 0.0,
+                 "foresight.stochastic_labels": False}
 
 
 def _drop_late_defaults(key: str, value):

@@ -202,6 +202,12 @@ class Foresight:
     terminal_noise: float = num(0.0, ge=0, le=10, doc="std of a zero-mean residual on the base "
                                 "in collect-terminals (0: the base alone)")
     k_rep: int = num(5, gt=0, le=100, doc="label rollouts per terminal state")
+    # true: label-rollouts sample pi_{k+1}'s residual from its Gaussian policy (its learned std),
+    # so the K_rep rollouts from one state are independent draws and kappa / K_rep estimates a
+    # success probability. false (as the paper-scale run was made): the residual's mean; with
+    # the base's flow sampled from its centre and a deterministic simulator, the K_rep rollouts
+    # of one state are then one outcome repeated (session 33: kappa in {0, K_rep} for 92 %).
+    stochastic_labels: bool = False
     label_batch: int = num(2048, gt=0, le=MAX_ENVS, doc="label-rollouts envs per batch (= eval E x S)")
     epochs: int = num(20, gt=0, le=10_000)
     fit_batch: int = num(128, gt=0, le=MAX_ENVS)

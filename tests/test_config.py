@@ -73,7 +73,12 @@ def test_a_late_key_named_on_its_own_is_recorded_only_off_its_default():
     cfg = config.load("wrench", ["scale=smoke"])
     assert "foresight.terminal_noise" not in config.select(cfg, keys)
     assert config.select(cfg, ["foresight"])["foresight"].keys() == \
-        {f for f in cfg.foresight if f != "terminal_noise"}
+        {f for f in cfg.foresight if f not in ("terminal_noise", "stochastic_labels")}
     noisy = config.load("wrench", ["scale=smoke", "foresight.terminal_noise=0.6"])
     assert config.select(noisy, keys)["foresight.terminal_noise"] == 0.6
     assert config.select(noisy, ["foresight"])["foresight"]["terminal_noise"] == 0.6
+    # label-rollouts' foresight.stochastic_labels (session 34) likewise
+    label_keys = list(STAGES["label-rollouts"].keys)
+    assert "foresight.stochastic_labels" not in config.select(cfg, label_keys)
+    sampled = config.load("wrench", ["scale=smoke", "foresight.stochastic_labels=true"])
+    assert config.select(sampled, label_keys)["foresight.stochastic_labels"] is True

@@ -94,3 +94,10 @@ def test_residual_noise_is_exactly_off_at_zero_and_explores_each_env_apart(smoke
     assert np.isfinite(hand(noisy)).all()
     assert np.abs(hand(noisy)[0] - hand(noisy)[1]).max() > 1e-4, hand(noisy)
     assert np.abs(hand(noisy) - hand(base)).max() > 1e-4
+    # Method.residual_sample (label-rollouts' foresight.stochastic_labels) scales each phase's
+    # own policy std (a zero residual's log_std is 0: std 1): on for GRASP, the two envs part;
+    # on only for INSERT, a GRASP rollout is the mean's, bit for bit.
+    sampled = rollout(explore._replace(residual_sample=np.array([1, 0, 0], np.float32)), st, key).final
+    elsewhere = rollout(explore._replace(residual_sample=np.array([0, 1, 0], np.float32)), st, key).final
+    assert np.abs(hand(sampled)[0] - hand(sampled)[1]).max() > 1e-4, hand(sampled)
+    assert np.asarray(elsewhere.data.qpos).tobytes() == np.asarray(base.data.qpos).tobytes()

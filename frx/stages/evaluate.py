@@ -47,6 +47,12 @@ class Method(NamedTuple):
     # mean). collect-terminals' `foresight.terminal_noise`: the base under a zero-mean residual
     # explores as a residual does before it has learned (NOTES.md, session 33).
     residual_noise: Any = np.float32(0.0)
+    # Per phase, a scale on the residual policy's own std (its learned log_std): 1 samples that
+    # phase's residual from its Gaussian policy as PPO trained it, 0 takes its mean (a zero
+    # residual's log_std is 0, so it must stay 0 there). label-rollouts'
+    # `foresight.stochastic_labels`: with a deterministic base and simulator, K_rep rollouts of
+    # the mean from one state are one outcome repeated (NOTES.md, session 34).
+    residual_sample: Any = np.zeros(3, np.float32)
 
 
 class Outcome(NamedTuple):
@@ -98,17 +104,21 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
                                      capacity=cap, live=~es.done)
 
         def with_residual(carries):
-            res, new_carries = [], []
+            res, stds, new_carries = [], [], []
             for k in range(3):
                 o = {"wrist_feat": frozen_wrist_features(method.trunk_params[k], wrist),
                      "proprio": proprio, "base_action": action}
                 start = (es.phase == k) & (prev_phase != k)
-                mean, _, _, c = net.apply(method.residual_params[k], carries[k],
-                                          jax.tree.map(lambda x: x[None], o), start[None])
+                mean, log_std, _, c = net.apply(method.residual_params[k], carries[k],
+                                                jax.tree.map(lambda x: x[None], o), start[None])
                 res.append(mean[0])
+                stds.append(jp.exp(log_std[0]))
                 new_carries.append(c)
-            res = jp.take_along_axis(jp.stack(res), es.phase[None, :, None], 0)[0]
+            pick = lambda xs: jp.take_along_axis(jp.stack(xs), es.phase[None, :, None], 0)[0]  # noqa: E731
+            res, std = pick(res), pick(stds)
             res = res + method.residual_noise * jax.random.normal(jax.random.fold_in(key, 0x5EED), res.shape)
+            scale = jp.asarray(method.residual_sample)[es.phase][:, None]
+            res = res + scale * std * jax.random.normal(jax.random.fold_in(key, 0x5A3D), res.shape)
             return action + alpha * res, tuple(new_carries)
 
         out, carries = jax.lax.cond(method.use_residual, with_residual, lambda c: (action, c), carries)

@@ -35,8 +35,9 @@ def _starts(task: WrenchTask):
 
 
 def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int, k_rep: int,
-        batch: int, seed: int, out_dir: Path) -> dict:
-    """next_phase: 0-based phase k+1. `make_rollout(n)` gives the rollout for n envs."""
+        batch: int, seed: int, out_dir: Path, extra: dict | None = None) -> dict:
+    """next_phase: 0-based phase k+1. `make_rollout(n)` gives the rollout for n envs; `extra`
+    joins the metrics."""
     out_dir.mkdir(parents=True, exist_ok=True)
     n = terminals["variant"].shape[0]
     per_batch = max(1, batch // k_rep)  # terminal states per device batch (x k_rep envs)
@@ -66,7 +67,7 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
     state_io.save_arrays(out_dir / "labels.npz", {"kappa": kappa, "k_rep": np.asarray(k_rep)})
     metrics = {"boundary": f"{next_phase}->{next_phase + 1}", "states": n, "k_rep": k_rep,
                "mean_label": float(kappa.mean() / k_rep), "kappa_histogram": hist.tolist(),
-               "nan_resets": nan_resets, "wall_time_s": time.time() - t0}
+               "nan_resets": nan_resets, "wall_time_s": time.time() - t0, **(extra or {})}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
@@ -85,8 +86,12 @@ def stage(job) -> dict:
     residuals = [zero_residual(task, net)] * K
     residuals[k] = load_residual(task, net, job.run_dir, reward, k + 1)
     terminals = state_io.load(job.path(f"terminals/phase_{k}/terminals.npz"))
-    m = run(task, make, chained(bases, tuple(residuals), task, net), terminals, k, int(f.k_rep),
-            int(f.label_batch), int(job.cfg.seed), job.out)
-    print(f"label-rollouts {k}->{k + 1} (pi_{k + 1} = base + {reward} residual): {m['states']} states, "
-          f"mean label {m['mean_label']:.3f}, kappa histogram {m['kappa_histogram']}")
+    method = chained(bases, tuple(residuals), task, net)
+    if bool(f.stochastic_labels):  # K_rep independent draws of pi_{k+1}'s residual policy
+        method = method._replace(residual_sample=np.eye(K, dtype=np.float32)[k])  # 0-based phase k
+    m = run(task, make, method, terminals, k, int(f.k_rep), int(f.label_batch), int(job.cfg.seed), job.out,
+            extra={"stochastic_labels": bool(f.stochastic_labels)})
+    how = "sampled" if m["stochastic_labels"] else "mean"
+    print(f"label-rollouts {k}->{k + 1} (pi_{k + 1} = base + {reward} residual, {how}): "
+          f"{m['states']} states, mean label {m['mean_label']:.3f}, kappa histogram {m['kappa_histogram']}")
     return m
