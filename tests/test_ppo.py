@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jp
 import numpy as np
+import pytest
 
 from frx.rl import ppo
 from frx.rl.gae import gae
@@ -168,3 +169,31 @@ def test_grouped_update_equals_independent_runs():
     # The two groups really are different runs (different keys -> different parameters).
     diff = max(float(np.abs(np.asarray(a[0]) - np.asarray(a[1])).max()) for a in jax.tree.leaves(ts_g.params))
     assert diff > 1e-3
+
+
+def test_split_update_is_the_one_program_update_timed_in_two_parts():
+    """train-residual's `SplitUpdate` (rollout and learning as two programs, timed apart) gives
+    what the one-program update gives: same metrics and parameters over three iterations
+    (critic-only warm-up included), and a positive time for each part."""
+    cfg = SMALL
+    env, net = _reach_env(cfg.num_envs), _small_net()
+    grouped_env = ppo.Env(jax.vmap(env.reset, in_axes=(0, None)), jax.vmap(env.step))
+    keys = jp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(7)])
+    one, tx = ppo.make_update(grouped_env, net, cfg, groups=2)
+    split, _ = ppo.make_update(grouped_env, net, cfg, groups=2, split=True)
+    assert isinstance(split, ppo.SplitUpdate)
+    ts_a = ts_b = ppo.init(keys, grouped_env, net, cfg, groups=2)
+    opt_a = opt_b = jax.vmap(tx.init)(ts_a.params)
+    for critic_only in (True, False, False):
+        ts_a, opt_a, m_a = one(ts_a, opt_a, critic_only)
+        ts_b, opt_b, m_b = split(ts_b, opt_b, critic_only)
+        np.testing.assert_allclose(np.asarray(m_a["mean_return"]), np.asarray(m_b["mean_return"]), rtol=1e-6)
+        rollout_s, learn_s = split.seconds
+        assert rollout_s > 0 and learn_s > 0
+    for a, b in zip(jax.tree.leaves(ts_a.params), jax.tree.leaves(ts_b.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    assert max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
+               for a, b in zip(jax.tree.leaves(ts_a.params), jax.tree.leaves(ppo.init(
+                   keys, grouped_env, net, cfg, groups=2).params), strict=True)) > 1e-4  # it learned
+    with pytest.raises(ValueError, match="grouped"):
+        ppo.make_update(env, net, cfg, split=True)

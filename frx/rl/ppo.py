@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -163,7 +164,8 @@ def init(key: jax.Array, env: Env, net: ActorCritic, cfg: PPOConfig, ctx: Any = 
                               jp.zeros((groups, cfg.num_envs))))
 
 
-def make_update(env: Env, net: ActorCritic, cfg: PPOConfig, groups: int | None = None):
+def make_update(env: Env, net: ActorCritic, cfg: PPOConfig, groups: int | None = None,
+                split: bool = False):
     """One PPO iteration: rollout, GAE, epochs x minibatches, as one jitted program.
 
     `update(ts, opt_state, critic_only)`: in the critic-only warm-up the env executes the base
@@ -176,8 +178,12 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig, groups: int | None =
     envs as one batch (the point: one big simulator batch instead of G small ones). Group g
     computes what an ungrouped run from the same key computes. Metrics are [G].
     Returns (update, optimizer); the caller owns the optimizer state (`optimizer.init`, vmapped
-    over groups when grouped)."""
+    over groups when grouped). `split` (grouped only): a `SplitUpdate`, two programs timed apart."""
     tx = make_optimizer(cfg)
+    if split:
+        if groups is None:
+            raise ValueError("make_update(split=True) takes a grouped env (groups=G)")
+        return SplitUpdate(env, net, cfg, tx), tx
     if groups is None:
         grouped = _grouped_update(_one_group(env), net, cfg, tx)
 
@@ -189,7 +195,9 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig, groups: int | None =
     return jax.jit(_grouped_update(env, net, cfg, tx)), tx
 
 
-def _grouped_update(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.GradientTransformation):
+def _grouped_parts(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.GradientTransformation):
+    """(collect, improve): an iteration's rollout (+ GAE) and its learning, which `update` runs
+    in sequence."""
     apply = jax.vmap(lambda p, c, o, s: net.apply(p, c, jax.tree.map(lambda x: x[None], o), s[None]))
 
     def policy_step(critic_only, ts: TrainState, _):
@@ -235,16 +243,23 @@ def _grouped_update(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.Gradie
                                  + [jp.all(jp.isfinite(v)) for v in info.values()]))
         return params, opt_state, key, {k: jp.mean(v) for k, v in info.items()}, finite
 
-    def update(ts: TrainState, opt_state, critic_only) -> tuple[TrainState, Any, dict]:
+    def collect(ts: TrainState, critic_only):
+        """The rollout of the iteration from `ts`: (state after it, trajectory, advantages,
+        returns, (dones, episode returns, counts))."""
         critic_only = jp.asarray(critic_only)
-        ts_in, carry0 = ts, ts.carry
-        ts, (traj, (dones, returns, counts)) = jax.lax.scan(
+        ts, (traj, stats) = jax.lax.scan(
             lambda t, x: policy_step(critic_only, t, x), ts, None, length=cfg.rollout_len)
         _, _, last_value, _ = apply(ts.params, ts.carry, ts.obs, ts.start)
         # GAE is elementwise over envs: [T, G, B] at once.
         adv, ret = gae(traj.reward, traj.value, traj.done, last_value[:, 0], cfg.gamma, cfg.lam)
+        return ts, traj, adv, ret, stats
+
+    def improve(ts_in: TrainState, opt_state, rolled, critic_only) -> tuple[TrainState, Any, dict]:
+        """Epochs x minibatches on `collect(ts_in)`'s rollout."""
+        critic_only = jp.asarray(critic_only)
+        ts, traj, adv, ret, (dones, returns, counts) = rolled
         params, opt_state, key, metrics, finite = jax.vmap(learn, in_axes=(0, 0, 1, 1, 1, 0, 0, None))(
-            ts.params, opt_state, traj, adv, ret, carry0, ts.key, critic_only)
+            ts.params, opt_state, traj, adv, ret, ts_in.carry, ts.key, critic_only)
         n_done = jp.sum(dones, axis=(0, 2))
         metrics.update(episodes=n_done, mean_return=jp.sum(returns, axis=(0, 2)) / jp.maximum(n_done, 1),
                        mean_reward=jp.mean(traj.reward, axis=(0, 2)),
@@ -256,4 +271,33 @@ def _grouped_update(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.Gradie
         out = jax.tree.map(lambda new, old: jax.lax.convert_element_type(new, old.dtype), out, ts_in)
         return out, opt_state, metrics
 
+    return collect, improve
+
+
+def _grouped_update(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.GradientTransformation):
+    collect, improve = _grouped_parts(env, net, cfg, tx)
+
+    def update(ts: TrainState, opt_state, critic_only) -> tuple[TrainState, Any, dict]:
+        return improve(ts, opt_state, collect(ts, critic_only), critic_only)
+
     return update
+
+
+class SplitUpdate:
+    """A grouped iteration as two programs, the rollout and the learning, with the seconds each
+    took in the last call (`seconds`: (rollout, learning)): the same computation as the one
+    program `make_update` gives, at the cost of one host sync per iteration, so every training
+    run records where its time goes (issue 17)."""
+
+    def __init__(self, env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.GradientTransformation):
+        collect, improve = _grouped_parts(env, net, cfg, tx)
+        self.collect, self.improve = jax.jit(collect), jax.jit(improve)
+        self.seconds = (0.0, 0.0)
+
+    def __call__(self, ts: TrainState, opt_state, critic_only):
+        t0 = time.perf_counter()
+        rolled = jax.block_until_ready(self.collect(ts, critic_only))
+        t1 = time.perf_counter()
+        out = jax.block_until_ready(self.improve(ts, opt_state, rolled, critic_only))
+        self.seconds = (t1 - t0, time.perf_counter() - t1)
+        return out

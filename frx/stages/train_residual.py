@@ -106,6 +106,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
         (r.out_dir / "curve.csv").write_text(_CSV_HEADER + "".join(",".join(map(str, x)) + "\n" for x in rr))
     tbs = [SummaryWriter(str(r.out_dir / "tb"), purge_step=done or None) for r in runs]
     nan_total = [float(sum(x[7] for x in rr if len(x) > 7)) for rr in rows]
+    split_s = []  # (rollout, learning) seconds of each iteration after this invocation's first
     bar = tqdm(range(done, len(schedule)), desc=f"train-residual phase {names}", unit="it",
                initial=done, total=len(schedule))
     for k in bar:
@@ -113,6 +114,9 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
         if k == warmup_iters:
             opt = jax.vmap(tx.init)(ts.params)  # joint training starts with fresh Adam moments
         new_ts, new_opt, m = update(ts, opt, critic_only)
+        seconds = getattr(update, "seconds", None)  # ppo.SplitUpdate's (a wrapper may hide it)
+        if seconds and k > done:  # this invocation's first iteration includes the compiles
+            split_s.append(seconds)
         m = {key: np.asarray(v, np.float64) for key, v in m.items()}
         bad = [runs[g].phase + 1 for g in range(G) if not m["finite"][g]]
         if bad:
@@ -142,7 +146,9 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                 if name in mg:
                     tbs[g].add_scalar(f"{stage}/{name}", mg[name], k)
         bar.set_postfix(stage=stage, success="/".join(f"{v:.3f}" for v in m["mean_return"][:G]),
-                        nan=int(sum(nan_total)))
+                        nan=int(sum(nan_total)),
+                        **({"rollout_s": f"{seconds[0]:.2f}", "learn_s": f"{seconds[1]:.2f}"}
+                           if seconds else {}))
         if (k + 1) % checkpoint_every == 0 or k + 1 == len(schedule):
             for g, r in enumerate(runs):
                 checkpoints.save_state(r.out_dir / "ckpt", _group(g, (ts, opt)), meta={
@@ -158,7 +164,10 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                    "samples": (warmup_iters + iters) * ppo_cfg.num_envs * ppo_cfg.rollout_len,
                    "final_success": float(np.mean([x[2] for x in joint[-5:]])) if joint else None,
                    "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None,
-                   "nan_resets": int(nan_total[g]), "trained_with_phases": [x.phase + 1 for x in runs]}
+                   "nan_resets": int(nan_total[g]), "trained_with_phases": [x.phase + 1 for x in runs],
+                   # medians over this invocation's iterations after its first (all G runs' time)
+                   "rollout_s_per_iteration": float(np.median([a for a, _ in split_s])) if split_s else None,
+                   "learn_s_per_iteration": float(np.median([b for _, b in split_s])) if split_s else None}
         (r.out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
         out.append(metrics)
     return out
@@ -205,7 +214,8 @@ def _fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, phase
 def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: float, shaping, groups: int = 1,
               phase_tasks: tuple | None = None, compact_share: float = 1.0):
     env = make_env(task, policy, ppo_cfg.num_envs, alpha, shaping, groups, phase_tasks, compact_share)
-    update, tx = ppo.make_update(env, net, ppo_cfg, groups)
+    # Two programs, timed apart: every run records its rollout vs learning seconds (issue 17).
+    update, tx = ppo.make_update(env, net, ppo_cfg, groups, split=True)
     return env, update, tx
 
 
