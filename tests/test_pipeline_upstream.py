@@ -50,6 +50,40 @@ def test_ablate_rows_a_set_of_phases_measures():
         ablate_base.rollout_rows(None, None, None, None, {"v": {0: {}}}, ["grasp_insert"], 2)
 
 
+def test_an_ablation_cut_in_its_rollouts_measures_only_the_rows_left(tmp_path):
+    """ablate-base writes each row's rates as it is measured: a run cut after its second row
+    measures only the third next time; a row whose policies changed, or other starts or
+    episodes, are measured again; a half-written file is ignored."""
+    path, ident = tmp_path / "ckpt" / "rows.json", {"episodes": 8, "granularities": ["grasp"]}
+    calls = []
+
+    def measure(v, stop_at=None):
+        if v == stop_at:
+            raise KeyboardInterrupt  # the call's limit, mid-row
+        calls.append(v)
+        return {"grasp": {"a": 0.5, "b": 0.25, "c": 0.75}[v]}
+
+    ids = {"a": 1, "b": 2, "c": 3}
+    with pytest.raises(KeyboardInterrupt):
+        ablate_base.measured_rows(ids, lambda v: measure(v, stop_at="c"), path, ident)
+    assert calls == ["a", "b"]
+    out = ablate_base.measured_rows(ids, measure, path, ident)
+    assert calls == ["a", "b", "c"]
+    assert out == {"a": {"grasp": 0.5}, "b": {"grasp": 0.25}, "c": {"grasp": 0.75}}
+    ablate_base.measured_rows({**ids, "b": 99}, measure, path, ident)  # b retrained
+    assert calls[3:] == ["b"]
+    ablate_base.measured_rows(ids, measure, path, {**ident, "episodes": 16})
+    assert calls[4:] == ["a", "b", "c"]
+    path.write_text('{"ident": ')
+    ablate_base.measured_rows(ids, measure, path, ident)
+    assert calls[7:] == ["a", "b", "c"]
+    # The checksum follows the policies' values.
+    p = {0: {"w": np.ones(3, np.float32)}}
+    q = {0: {"w": np.array([1, 1, 1.5], np.float32)}}
+    assert ablate_base.params_crc(p) == ablate_base.params_crc({0: {"w": np.ones(3, np.float32)}})
+    assert ablate_base.params_crc(p) != ablate_base.params_crc(q)
+
+
 def test_ablate_base_rows_come_from_the_selection_starts(run_dir):
     # The trained base's rows (the recipe and its raw weights) and one variant trained here,
     # with the consecutive rows (same program: a rollout only runs on through later phases).

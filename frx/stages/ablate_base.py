@@ -103,11 +103,52 @@ def granularities(phases: tuple[int, ...], chained_rows: bool = False) -> list[s
     return singles + spans
 
 
+def params_crc(by_phase: dict) -> int:
+    """A checksum of a row's policies ({phase: params}): what its measured rates belong to."""
+    import jax
+
+    crc = 0
+    for k in sorted(by_phase):
+        for leaf in jax.tree.leaves(by_phase[k]):
+            crc = zlib.crc32(np.ascontiguousarray(np.asarray(leaf)).tobytes(), crc)
+    return crc
+
+
+def measured_rows(row_ids: dict[str, int], measure, path: Path | None, ident: dict) -> dict[str, dict]:
+    """{row: measure(row)} for the rows of `row_ids` ({row: its policies' checksum}), each result
+    written to `path` (JSON) as soon as it is measured, so a run cut in the rollouts (a device
+    call's limit) measures only the rows left. A saved result is reused only under the same
+    `ident` (starts, keys, episodes, granularities) and the same policy checksum."""
+    saved: dict[str, dict] = {}
+    if path is not None and path.exists():
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError:  # cut while writing it
+            doc = {}
+        if doc.get("ident") == ident:
+            saved = doc["rows"]
+    out = {}
+    for v, rid in row_ids.items():
+        if saved.get(v, {}).get("id") == rid:
+            print(f"ablate-base {v}: measured earlier, read from {path}", flush=True)
+            out[v] = saved[v]["rates"]
+            continue
+        out[v] = measure(v)
+        saved[v] = {"id": rid, "rates": out[v]}
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"ident": ident, "rows": saved}))
+            tmp.replace(path)
+    return out
+
+
 def rollout_rows(task: WrenchTask, policy, cfg, run_dir: Path, params: dict[str, dict], grans: list[str],
-                 episodes: int) -> dict[str, dict[str, float]]:
+                 episodes: int, done_path: Path | None = None) -> dict[str, dict[str, float]]:
     """{row: {granularity: success}} for rows of per-phase policy params ({phase (0-based):
     params}), rolled out with training-side keys from ablate-base's oracle starts (the
-    selection banks where collect-demos made them). Every row sees the same starts and keys."""
+    selection banks where collect-demos made them). Every row sees the same starts and keys.
+    `done_path`: rows measured there before are not rolled out again (`measured_rows`)."""
     run_phases = {k for g in grans for k in range(ev.GRANULARITIES[g][0], ev.GRANULARITIES[g][1] + 1)}
     for v, by_phase in params.items():
         if run_phases - set(by_phase):
@@ -119,15 +160,18 @@ def rollout_rows(task: WrenchTask, policy, cfg, run_dir: Path, params: dict[str,
     prefix = ablate_prefix(run_dir)
     d = run_dir / "demos"
     banks = {phase: state_io.load(d / f"{prefix}_{PHASES[phase]}.npz") for phase in (GRASP, INSERT, ROTATE)}
-    out = {}
-    for v, by_phase in params.items():
+
+    def measure(v: str) -> dict[str, float]:
+        by_phase = params[v]
         # Phases no granularity runs get any policy of the right structure: never rolled out.
         some = next(iter(by_phase.values()))
         bases = [by_phase.get(k, some) for k in range(3)]
         method = chained(bases + [bases[0]], None, task, net)
         r = ev.evaluate(task, rollout, method, banks, grans, episodes, 1, key_offset=SELECTION_KEY_OFFSET)
-        out[v] = {g: r[g][0] for g in grans}
-    return out
+        return {g: r[g][0] for g in grans}
+
+    ident = {"prefix": prefix, "episodes": episodes, "granularities": grans, "key": SELECTION_KEY_OFFSET}
+    return measured_rows({v: params_crc(p) for v, p in params.items()}, measure, done_path, ident)
 
 
 def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episodes: int,
@@ -172,7 +216,7 @@ def run(task: WrenchTask, demos: dict, run_dir: Path, cfg, variants: dict, episo
     split = {"select": "selection starts", "start": "training starts"}[prefix]
     grans = granularities(phases, chained_rows)
     measured = rollout_rows(task, policy, cfg, run_dir, {v: row["params"] for v, row in rows.items()},
-                            grans, episodes)
+                            grans, episodes, done_path=out_dir / "ckpt" / "rows.json")
     results = {}
     for v, row in rows.items():
         results[v] = dict(measured[v])
