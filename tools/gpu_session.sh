@@ -12,7 +12,8 @@
 # (the three at once, grouped), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
 # compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
-# to those stages (EVAL_ARGS to base-rows too); ALG_ARGS to every Algorithm 1 step and evaluate. SCALE (default paper) and DEADLINE (seconds for the whole call,
+# to those stages (EVAL_ARGS to base-rows too); ALG_ARGS to every Algorithm 1 step and evaluate,
+# ALG_ARGS_1 / ALG_ARGS_2 to one boundary's predictorK / foresK only. SCALE (default paper) and DEADLINE (seconds for the whole call,
 # default 570) are read from the environment.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}
@@ -150,6 +151,13 @@ step() {
 }
 cli=(python3 -m frx.cli)
 ALG_TAG=${ALG_ARGS:+-$(printf '%s' "$ALG_ARGS" | md5sum | cut -c1-8)}
+# ALG_ARGS_1 / ALG_ARGS_2: further overrides for boundary 1's / 2's steps alone (predictorK,
+# foresK), e.g. terminal noise where the residual's terminal states leave the base's (GRASP)
+# but not where they stay inside them (INSERT, NOTES.md session 34). Word-split and re-joined,
+# so ALG_ARGS alone gives the tag it always gave.
+args_for() { local v="ALG_ARGS_$1"; local a=(${ALG_ARGS:-} ${!v:-}); printf '%s' "${a[*]}"; }
+tag_of() { if [ -n "$1" ]; then printf -- '-%s' "$(printf '%s' "$1" | md5sum | cut -c1-8)"; fi; }
+EVAL_TAG=$(a=(${ALG_ARGS:-} ${ALG_ARGS_1:-} ${ALG_ARGS_2:-}); tag_of "${a[*]}")  # either boundary's change redoes eval
 for s in "$@"; do
   case $s in
     # Each bench program compiles for ~50 s on an H100: keep the list short.
@@ -264,21 +272,21 @@ print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") |
     # foresight.terminal_noise=0.223); with it set, these steps' .done marks carry its hash, so a
     # run dir finished with other settings is not skipped as done (the stages themselves redo
     # what the overrides make stale).
-    predictor1|predictor2) k=${s#predictor}
-          step "$s$ALG_TAG" bash -c 'set -e; for st in collect-terminals label-rollouts fit-predictor; do
-             python3 -m frx.cli "$st" --phase "$1" scale="$2" run_dir="$0" ${ALG_ARGS:-}; done' "$RUN" "$k" "$SCALE" ;;
+    predictor1|predictor2) k=${s#predictor}; A=$(args_for "$k")
+          step "$s$(tag_of "$A")" bash -c 'set -e; for st in collect-terminals label-rollouts fit-predictor; do
+             python3 -m frx.cli "$st" --phase "$1" scale="$2" run_dir="$0" $3; done' "$RUN" "$k" "$SCALE" "$A" ;;
     # FORES_MIN (s, default 0): start a foresight residual only with at least that much of the
     # call left (a session's last call: one it cannot finish would be lost with the machine).
-    fores1|fores2) left=$(( DEADLINE - ($(date +%s) - START) ))
-          if [ ! -f "$RUN/.done-$s$ALG_TAG" ] && [ "$left" -lt "${FORES_MIN:-0}" ]; then
+    fores1|fores2) left=$(( DEADLINE - ($(date +%s) - START) )); A=$(args_for "${s#fores}")
+          if [ ! -f "$RUN/.done-$s$(tag_of "$A")" ] && [ "$left" -lt "${FORES_MIN:-0}" ]; then
             echo "== $s: not started, $left s left < FORES_MIN=${FORES_MIN}"; break; fi
-          step "$s$ALG_TAG" "${cli[@]}" train-residual --phase "${s#fores}" reward=foresight scale=$SCALE \
-             run_dir="$RUN" ${RES_ARGS:-} ${ALG_ARGS:-} ;;
+          step "$s$(tag_of "$A")" "${cli[@]}" train-residual --phase "${s#fores}" reward=foresight scale=$SCALE \
+             run_dir="$RUN" ${RES_ARGS:-} $A ;;
     # eval: EVAL_ARGS may narrow eval.granularities; eval-all then measures the rest (each
     # (method, granularity) result is kept as it lands, so the two share the finished ones).
-    eval) step "eval$ALG_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ${ALG_ARGS:-} ;;
-    eval2) step "eval2$ALG_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ${ALG_ARGS:-} ;;
-    eval-all) step "eval-all$ALG_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${ALG_ARGS:-} ;;
+    eval) step "eval$EVAL_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ${ALG_ARGS:-} ;;
+    eval2) step "eval2$EVAL_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${EVAL_ARGS:-} ${ALG_ARGS:-} ;;
+    eval-all) step "eval-all$EVAL_TAG" "${cli[@]}" evaluate scale=$SCALE run_dir="$RUN" ${ALG_ARGS:-} ;;
     coupling) step coupling "${cli[@]}" coupling scale=$SCALE run_dir="$RUN" ;;
     *) echo "unknown step $s"; exit 2 ;;
   esac || break
