@@ -175,3 +175,48 @@ def test_gpu_session_runs_only_run_dir_free_steps_until_every_seed_part_came(tmp
     blob = b"".join(p.read_bytes() for p in sorted((tmp_path / "out2").glob("state.tar.gz.part-*")))
     with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
         assert tar.getnames() == ["run/.device_delta"]
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
+def test_gpu_session_gives_each_boundary_its_own_algorithm1_overrides(tmp_path, monkeypatch):
+    """ALG_ARGS reaches every Algorithm 1 step and evaluate, ALG_ARGS_1 only boundary 1's
+    (predictor1 = its three stages, fores1); each step's .done mark carries the hash of what it
+    was given, so boundary 2's mark is the one ALG_ARGS alone always gave."""
+    import hashlib
+    import sys
+
+    repo, home = tmp_path / "repo", tmp_path / "home"
+    (repo / "tools").mkdir(parents=True)
+    shutil.copy(ROOT / "tools/gpu_session.sh", repo / "tools")
+    shutil.copy(ROOT / "tools/device_state.py", repo / "tools")
+    (repo / ".device/site").mkdir(parents=True)
+    (repo / ".device/site/.ok").write_text("")
+    _run_dir(home)
+    ds.seed(home, repo / ".device", first=10**9, each=10**9)
+    # python3 as the driver calls it: frx's CLI only logs its arguments; anything else is real.
+    fake, log = tmp_path / "bin", tmp_path / "frx_calls.log"
+    fake.mkdir()
+    (fake / "python3").write_text(f'#!/bin/bash\nif [ "$1 $2" = "-m frx.cli" ]; then shift 2; '
+                                  f'echo "$*" >> {log}; exit 0; fi\nexec {sys.executable} "$@"\n')
+    (fake / "python3").chmod(0o755)
+    both, one = "foresight.stochastic_labels=true", "foresight.terminal_noise=0.223"
+    env = dict(os.environ, OUT=str(tmp_path / "out"), DEADLINE="200", PATH=f"{fake}:{os.environ['PATH']}",
+               ALG_ARGS=both, ALG_ARGS_1=one)
+    steps = ["predictor2", "predictor1", "fores1", "eval"]
+    r = subprocess.run(["bash", "tools/gpu_session.sh", *steps], cwd=repo, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    calls = log.read_text().splitlines()
+    stages = [c.split()[0] for c in calls]
+    predictor = ["collect-terminals", "label-rollouts", "fit-predictor"]
+    assert stages == predictor * 2 + ["train-residual", "evaluate"]
+    for c in calls[:3]:
+        assert "--phase 2" in c and c.endswith(f"run_dir={repo}/.device/run {both}"), c
+    for c in calls[3:6]:
+        assert "--phase 1" in c and c.endswith(f"{both} {one}"), c
+    assert "--phase 1" in calls[6] and "reward=foresight" in calls[6] and calls[6].endswith(f"{both} {one}")
+    assert calls[7].endswith(both)
+    tag = lambda s: hashlib.md5(s.encode()).hexdigest()[:8]  # noqa: E731
+    marks = {p.name for p in (repo / ".device/run").glob(".done-*")}
+    assert {f".done-predictor2-{tag(both)}", f".done-predictor1-{tag(both + ' ' + one)}",
+            f".done-fores1-{tag(both + ' ' + one)}", f".done-eval-{tag(both + ' ' + one)}"} <= marks, marks
