@@ -150,13 +150,13 @@ step() {
   return "$rc"
 }
 cli=(python3 -m frx.cli)
-ALG_TAG=${ALG_ARGS:+-$(printf '%s' "$ALG_ARGS" | md5sum | cut -c1-8)}
 # ALG_ARGS_1 / ALG_ARGS_2: further overrides for boundary 1's / 2's steps alone (predictorK,
 # foresK), e.g. terminal noise where the residual's terminal states leave the base's (GRASP)
 # but not where they stay inside them (INSERT, NOTES.md session 34). Word-split and re-joined,
 # so ALG_ARGS alone gives the tag it always gave.
 args_for() { local v="ALG_ARGS_$1"; local a=(${ALG_ARGS:-} ${!v:-}); printf '%s' "${a[*]}"; }
 tag_of() { if [ -n "$1" ]; then printf -- '-%s' "$(printf '%s' "$1" | md5sum | cut -c1-8)"; fi; }
+ALG_TAG=$(tag_of "${ALG_ARGS:-}")  # backward's: ALG_ARGS alone
 EVAL_TAG=$(a=(${ALG_ARGS:-} ${ALG_ARGS_1:-} ${ALG_ARGS_2:-}); tag_of "${a[*]}")  # either boundary's change redoes eval
 for s in "$@"; do
   case $s in

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from frx import build, checkpoints
+from frx import build, checkpoints, manifest
 from frx.pipeline import PHASES, ablate_prefix
 from frx.sim import state_io
 from frx.sim.wrench_task import GRASP, INSERT, ROTATE, WrenchTask
@@ -137,9 +137,7 @@ def measured_rows(row_ids: dict[str, int], measure, path: Path | None, ident: di
         saved[v] = {"id": rid, "rates": out[v]}
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps({"ident": ident, "rows": saved}))
-            tmp.replace(path)
+            manifest.write_text_atomic(path, json.dumps({"ident": ident, "rows": saved}))
     return out
 
 
