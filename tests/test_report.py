@@ -57,3 +57,45 @@ def test_stage_times_count_a_grouped_residual_run_once_and_resumed_time_in_full(
     walls = report.stage_times(run, manifests)
     assert walls == {"residual/constant/phase_1+2+3": 700.0, "residual/foresight/phase_2": 310.0,
                      "base": 660.0, "total": 1670.0}
+
+
+def test_report_names_each_stages_card_and_how_the_predictor_data_was_made(tmp_path):
+    """A paper-scale run is made over several lent machines: the report gives the card of every
+    stage time (from the manifests, or from `frx reproduce`'s log where one exists), and each
+    boundary's Algorithm 2 settings (terminal noise, labels from the residual's mean or samples)
+    with the label counts they gave."""
+    run = tmp_path / "run"
+    for d, secs, dev in (("demos", 100.0, "NVIDIA H100 80GB HBM3"), ("eval", 50.0, "NVIDIA H200"),
+                         ("terminals/phase_1", 40.0, "NVIDIA H200")):
+        (run / d).mkdir(parents=True)
+        manifest.write(run / d, d, {}, [], None, secs)
+        m = json.loads((run / d / manifest.NAME).read_text())
+        (run / d / manifest.NAME).write_text(json.dumps({**m, "device": dev}))
+    terminals = {"kept": 2560, "attempts": 3456, "base_success_rate": 0.741, "from_expert": 0,
+                 "terminal_noise": 0.223}
+    labels = {"k_rep": 5, "mean_label": 0.642, "kappa_histogram": [10, 9, 10, 13, 30, 24],
+              "stochastic_labels": True}
+    (run / "terminals/phase_1/metrics.json").write_text(json.dumps(terminals))
+    (run / "labels/phase_1").mkdir(parents=True)
+    (run / "labels/phase_1/metrics.json").write_text(json.dumps(labels))
+    (run / "labels/phase_2").mkdir(parents=True)  # made before the switch existed: the mean
+    (run / "labels/phase_2/metrics.json").write_text(json.dumps(
+        {"k_rep": 5, "mean_label": 0.853, "kappa_histogram": [1, 0, 0, 0, 0, 5]}))
+    s = report.write(run, tmp_path / "out", "paper")
+    assert s["stage_device"] == {"demos": "NVIDIA H100 80GB HBM3", "eval": "NVIDIA H200",
+                                 "terminals/phase_1": "NVIDIA H200"}
+    assert s["predictor_data"]["grasp_insert"] == {**terminals, **labels}
+    assert s["predictor_data"]["insert_rotate"]["stochastic_labels"] is False
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "| demos | 100.0 | NVIDIA H100 80GB HBM3 |" in md and "| eval | 50.0 | NVIDIA H200 |" in md
+    assert "NVIDIA H200 (2 stages), NVIDIA H100 80GB HBM3 (1 stages)" in md
+    assert "| grasp_insert | 2560 / 3456 | 74.1 % | 0.223 | 0 | 5 | samples | 0.642 |" in md
+    assert "| insert_rotate | - / - | - | - | - | 5 | mean | 0.853 |" in md
+    # `frx reproduce`'s log, when there is one, names the card of every invocation of a stage
+    (run / "reproduce_times.json").write_text(json.dumps({"runs": [
+        {"device": "NVIDIA H100 80GB HBM3", "stages": {"collect-demos": 90.0}, "wall_s": 95.0},
+        {"device": "NVIDIA H200", "stages": {"collect-demos": 10.0, "evaluate": 50.0}, "wall_s": 61.0}]}))
+    s = report.write(run, tmp_path / "out", "paper")
+    assert s["wall_time_s"] == {"collect-demos": 100.0, "evaluate": 50.0, "total": 156.0}
+    assert s["stage_device"] == {"collect-demos": "NVIDIA H100 80GB HBM3 + NVIDIA H200",
+                                 "evaluate": "NVIDIA H200"}

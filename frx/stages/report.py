@@ -69,6 +69,58 @@ def stage_times(run_dir: Path, manifests: dict[str, dict]) -> dict[str, float]:
     return walls
 
 
+def stage_devices(run_dir: Path, manifests: dict[str, dict], walls: dict[str, float]) -> dict[str, str]:
+    """The card behind each stage time (issue 20: "each stage's time and the card recorded"): a
+    paper-scale run is made over several lent machines, an H100 on one call and an H200 on the
+    next, so one device line for the whole run would misstate it. From `frx reproduce`'s log
+    (every invocation's device: a stage resumed on different cards lists each) when it exists,
+    else from the artifacts' manifests (each holds its last invocation's card)."""
+    seen: dict[str, list[str]] = {}
+
+    def add(stage: str, dev: str | None) -> None:
+        if dev and dev not in seen.setdefault(stage, []):
+            seen[stage].append(dev)
+
+    log = _json(run_dir / "reproduce_times.json")
+    if log and log.get("runs"):
+        for r in log["runs"]:
+            for k in r.get("stages", {}):
+                add(k, r.get("device"))
+    else:
+        for k, v in manifests.items():
+            m = _json(run_dir / k / "metrics.json") or {}
+            together = m.get("trained_with_phases") or []
+            if k.startswith("residual/") and len(together) > 1:
+                k = f"residual/{Path(k).parent.name}/phase_{'+'.join(str(x) for x in together)}"
+            add(k, v.get("device"))
+    return {k: " + ".join(seen[k]) for k in walls if k in seen}
+
+
+def predictor_data(run_dir: Path) -> dict[str, dict]:
+    """How each boundary's predictor data was made (Algorithm 2): the terminal states' source
+    (the base's success rate, whether under a zero-mean residual's noise, expert top-ups) and
+    the labels' (K_rep, the residual's mean or samples from its policy, the kappa histogram).
+    The report states it because frx's switches off the paper's defaults change what a
+    predictor can learn (README: "The predictor's data")."""
+    out = {}
+    for k, name in BOUNDARIES.items():
+        t = _json(run_dir / "terminals" / f"phase_{k}" / "metrics.json")
+        lab = _json(run_dir / "labels" / f"phase_{k}" / "metrics.json")
+        if not (t or lab):
+            continue
+        d: dict = {}
+        if t:
+            d.update({"kept": t.get("kept"), "attempts": t.get("attempts"),
+                      "base_success_rate": t.get("base_success_rate"),
+                      "from_expert": t.get("from_expert", 0), "terminal_noise": t.get("terminal_noise", 0.0)})
+        if lab:
+            d.update({"k_rep": lab.get("k_rep"), "mean_label": lab.get("mean_label"),
+                      "kappa_histogram": lab.get("kappa_histogram"),
+                      "stochastic_labels": bool(lab.get("stochastic_labels", False))})
+        out[name] = d
+    return out
+
+
 def summarize(run_dir: Path, scale: str) -> dict:
     manifests = {str(p.parent.relative_to(run_dir)): manifest.read(p.parent)
                  for p in sorted(run_dir.rglob(manifest.NAME))}
@@ -90,7 +142,9 @@ def summarize(run_dir: Path, scale: str) -> dict:
     device, commit = (pick("device") or [("unknown",)])[0][0], (pick("code") or [("unknown",)])[0][0]
     return {"device": device, "commit": commit,
             "scale": scale, "wall_time_s": walls, "episodes_per_seed": ev.get("episodes_per_seed"),
-            "seeds": ev.get("seeds"), "success": success, "predictor": predictor, "terminal_score": scores}
+            "seeds": ev.get("seeds"), "success": success, "predictor": predictor, "terminal_score": scores,
+            "stage_device": stage_devices(run_dir, manifests, walls),
+            "predictor_data": predictor_data(run_dir)}
 
 
 def _curves_png(run_dir: Path, path: Path) -> bool:
@@ -140,6 +194,13 @@ def _labels_png(run_dir: Path, path: Path) -> bool:
     return drew
 
 
+def _devices_line(s: dict) -> str:
+    cards = Counter(d for v in s["stage_device"].values() for d in v.split(" + "))
+    if len(cards) <= 1:
+        return s["device"]
+    return ", ".join(f"{d} ({n} stages)" for d, n in cards.most_common()) + " (each stage's below)"
+
+
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x[0]:.1f} ± {100 * x[1]:.1f}"
 
@@ -150,7 +211,7 @@ def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
     (out_dir / "summary.json").write_text(json.dumps(s, indent=2))
     cols = list(GRANULARITIES)
     lines = [f"# frx report: {run_dir}", "",
-             f"Device: {s['device']}; commit: {s['commit']}; scale: {s['scale']}; "
+             f"Device: {_devices_line(s)}; commit: {s['commit']}; scale: {s['scale']}; "
              f"{s['episodes_per_seed']} episodes x {s['seeds']} seeds. Ours first, the paper's "
              "(Isaac Gym, pi0) in brackets.", "",
              "## Success rates (%) (paper Table II)", "",
@@ -170,6 +231,20 @@ def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
                          f"[{p['majority']:.3f}] | {q['brier']:.4f} | {q['ece']:.4f} | {q['n_test']} |")
         else:
             lines.append(f"| {name} | not trained | | | | |")
+    if s["predictor_data"]:
+        lines += ["", "### The predictors' data (Algorithm 2)", "",
+                  "| boundary | terminal states kept / episodes | base success | residual noise on the base "
+                  "| expert top-up | K_rep | labels from pi_k+1's | mean label | kappa histogram |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for name, d in s["predictor_data"].items():
+            rate, mean = d.get("base_success_rate"), d.get("mean_label")
+            source = ("samples" if d["stochastic_labels"] else "mean") if "stochastic_labels" in d else "-"
+            lines.append(
+                f"| {name} | {d.get('kept', '-')} / {d.get('attempts', '-')} | "
+                f"{'-' if rate is None else f'{100 * rate:.1f} %'} | "
+                f"{d.get('terminal_noise', '-') or 'none'} | "
+                f"{d.get('from_expert', '-')} | {d.get('k_rep', '-')} | {source} | "
+                f"{'-' if mean is None else f'{mean:.3f}'} | {d.get('kappa_histogram', '-')} |")
     lines += ["", "## Mean predictor score of terminal states (paper Table III)", "",
               "| method | GRASP terminal | INSERT terminal |", "|---|---|---|"]
     fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
@@ -187,8 +262,8 @@ def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
         if png.exists():
             (out_dir / f"reliability_{k}.png").write_bytes(png.read_bytes())
             lines.append(f"![reliability {BOUNDARIES[k]}](reliability_{k}.png)")
-    lines += ["", "## Stage wall times (s)", "", "| stage | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v} |" for k, v in s["wall_time_s"].items()]
+    lines += ["", "## Stage wall times (s)", "", "| stage | seconds | card |", "|---|---|---|"]
+    lines += [f"| {k} | {v} | {s['stage_device'].get(k, '')} |" for k, v in s["wall_time_s"].items()]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
     return s
 
