@@ -77,7 +77,7 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     state_io.save_arrays(out_dir / "images.npz", {"third": cat(third), "wrist": cat(wrist)})
     metrics = {"phase": phase + 1, "kept": min(successes, keep), "wanted": keep, "attempts": attempts,
                "base_success_rate": (successes - from_expert) / attempts, "from_expert": from_expert,
-               "nan_resets": nan_resets, "terminal_noise": float(method.residual_noise),
+               "nan_resets": nan_resets, "terminal_noise": round(float(method.residual_noise), 6),
                "wall_time_s": time.time() - t0}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics

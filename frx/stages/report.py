@@ -237,12 +237,12 @@ def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
                   "| expert top-up | K_rep | labels from pi_k+1's | mean label | kappa histogram |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for name, d in s["predictor_data"].items():
-            rate, mean = d.get("base_success_rate"), d.get("mean_label")
+            rate, mean, noise = d.get("base_success_rate"), d.get("mean_label"), d.get("terminal_noise")
             source = ("samples" if d["stochastic_labels"] else "mean") if "stochastic_labels" in d else "-"
             lines.append(
                 f"| {name} | {d.get('kept', '-')} / {d.get('attempts', '-')} | "
                 f"{'-' if rate is None else f'{100 * rate:.1f} %'} | "
-                f"{d.get('terminal_noise', '-') or 'none'} | "
+                f"{'-' if noise is None else f'{noise:.4g}' if noise else 'none'} | "
                 f"{d.get('from_expert', '-')} | {d.get('k_rep', '-')} | {source} | "
                 f"{'-' if mean is None else f'{mean:.3f}'} | {d.get('kappa_histogram', '-')} |")
     lines += ["", "## Mean predictor score of terminal states (paper Table III)", "",
