@@ -50,6 +50,10 @@ class Task:
                                     doc="nut sizes of the 5 variants, m")
     clearance: float = num(0.0012, gt=0, lt=0.002, allowed="(0, 0.002) m",
                            doc="total jaw-to-flat clearance, m")
+    # MJX line-search iterations per constraint-solver iteration (TaskConfig.ls_iterations:
+    # under vmap each solver iteration pays all of them). 8, the MJCF's, is what every artifact
+    # so far was made with (a late default: left out of manifests at 8).
+    ls_iterations: int = num(8, gt=0, le=50, doc="MJX line-search iterations per solver iteration")
 
 
 @dataclass

@@ -82,3 +82,23 @@ def test_a_late_key_named_on_its_own_is_recorded_only_off_its_default():
     assert "foresight.stochastic_labels" not in config.select(cfg, label_keys)
     sampled = config.load("wrench", ["scale=smoke", "foresight.stochastic_labels=true"])
     assert config.select(sampled, label_keys)["foresight.stochastic_labels"] is True
+
+
+def test_line_search_iterations_reach_both_engines_and_are_recorded_only_off_the_mjcf_value():
+    """task.ls_iterations (session 35, issue 17's lever): the built task's MJX model and the C
+    engine's model both take it; at the MJCF's 8 every manifest records what it did before the
+    key existed (the paper-scale run dir stays up to date), any other value is recorded."""
+    from frx import build
+    from frx.pipeline import STAGES
+    from frx.sim.wrench_task import build_mj_model
+
+    assert build_mj_model().opt.ls_iterations == 8  # the MJCF's value is the default's
+    keys = list(STAGES["collect-demos"].keys)
+    cfg = config.load("wrench", ["scale=smoke"])
+    assert "ls_iterations" not in config.select(cfg, keys)["task"]
+    fewer = config.load("wrench", ["scale=smoke", "task.ls_iterations=4"])
+    assert config.select(fewer, keys)["task"]["ls_iterations"] == 4
+    task = build.make_task(fewer)
+    assert task.mjx_model.opt.ls_iterations == 4 and task.mj_model.opt.ls_iterations == 4
+    assert task.for_phase(0).mjx_model.opt.ls_iterations == 4  # the phase models too
+    assert build.make_task(cfg).mjx_model.opt.ls_iterations == 8

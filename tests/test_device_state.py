@@ -220,3 +220,38 @@ def test_gpu_session_gives_each_boundary_its_own_algorithm1_overrides(tmp_path, 
     marks = {p.name for p in (repo / ".device/run").glob(".done-*")}
     assert {f".done-predictor2-{tag(both)}", f".done-predictor1-{tag(both + ' ' + one)}",
             f".done-fores1-{tag(both + ' ' + one)}", f".done-eval-{tag(both + ' ' + one)}"} <= marks, marks
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
+def test_gpu_session_times_each_line_search_setting_before_the_seed_is_complete(tmp_path, monkeypatch):
+    """bench-ls / expert-ls read no run dir, so they run on a call whose seed is still in parts:
+    bench-ls once per LS_LIST setting, expert-ls for every setting but the as-built 8, each in a
+    scratch run dir of its own (the run's demos must not change)."""
+    import sys
+
+    repo, home = tmp_path / "repo", tmp_path / "home"
+    (repo / "tools").mkdir(parents=True)
+    shutil.copy(ROOT / "tools/gpu_session.sh", repo / "tools")
+    shutil.copy(ROOT / "tools/device_state.py", repo / "tools")
+    (repo / ".device/site").mkdir(parents=True)
+    (repo / ".device/site/.ok").write_text("")
+    _run_dir(home)
+    monkeypatch.setattr(ds, "PART", 30_000)
+    dirs = ds.seed(home, repo / ".device", first=70_000, each=10**9)
+    shutil.rmtree(dirs[1])  # the second part has not come
+    fake, log = tmp_path / "bin", tmp_path / "frx_calls.log"
+    fake.mkdir()
+    (fake / "python3").write_text(f'#!/bin/bash\nif [ "$1 $2" = "-m frx.cli" ]; then shift 2; '
+                                  f'echo "$*" >> {log}; exit 0; fi\nexec {sys.executable} "$@"\n')
+    (fake / "python3").chmod(0o755)
+    env = dict(os.environ, OUT=str(tmp_path / "out"), DEADLINE="200", PATH=f"{fake}:{os.environ['PATH']}",
+               LS_LIST="8 4 3")
+    r = subprocess.run(["bash", "tools/gpu_session.sh", "bench-ls", "expert-ls", "base-rows"], cwd=repo,
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3 and "base-rows: not run (seed incomplete)" in r.stdout, r.stdout + r.stderr
+    calls = log.read_text().splitlines()
+    assert [c.split()[0] for c in calls] == ["bench"] * 3 + ["collect-demos"] * 2
+    assert all("bench.bounds_batch=0" in c and "bench.batch_sizes=[4096]" in c for c in calls[:3])
+    assert [c.split("task.ls_iterations=")[1].split()[0] for c in calls] == ["8", "4", "3", "4", "3"]
+    scratch = [c.split("run_dir=")[1].split()[0] for c in calls[3:]]
+    assert scratch == [f"{repo}/.device/scratch_ls4", f"{repo}/.device/scratch_ls3"]

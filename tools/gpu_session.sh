@@ -9,7 +9,7 @@
 # expert demos = the expert success measurement), base, time-base (demos + base in a scratch run dir: train-base's
 # wall time), ablate-scratch (the recipe ablation there), ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
-# (the three at once, grouped), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
+# (the three at once, grouped), bench-ls / expert-ls (line-search settings: speed and expert success), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
 # compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
 # to those stages (EVAL_ARGS to base-rows too); ALG_ARGS to every Algorithm 1 step and evaluate,
@@ -134,7 +134,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
-  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base|ablate-scratch) ;;
+  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base|ablate-scratch|expert-ls*) ;;
     *) echo "== $name: not run (seed incomplete)"; return 0 ;; esac; fi
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
   local left=$(( DEADLINE - ($(date +%s) - START) ))
@@ -187,6 +187,16 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     # (PARITY_ENVS envs, default 2048; 4 programs).
     phase-parity) step phase-parity python3 tools/phase_contacts_mjx.py "${PARITY_ENVS:-2048}" 0 \
              "$DEV/res/phase_parity.json" ;;
+    # bench-ls: the full task's env at 4,096 envs, physics only and with both cameras, for each
+    # line-search setting in LS_LIST (default "8 4"; task.ls_iterations, 8 = as built; 2 programs
+    # each). expert-ls: the paper-scale expert demos under each setting in LS_LIST but 8, in a
+    # scratch run dir of their own (the expert's full-task success there is issue 17's ">= 95 %").
+    bench-ls) for ls in ${LS_LIST:-8 4}; do
+             step "bench-ls$ls" "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[4096]" bench.bounds_batch=0 \
+               task.ls_iterations=$ls --json "$DEV/res/bench_ls$ls.json" || break; done ;;
+    expert-ls) for ls in ${LS_LIST:-8 4}; do [ "$ls" = 8 ] && continue
+             step "expert-ls$ls" "${cli[@]}" collect-demos scale=$SCALE run_dir="$DEV/scratch_ls$ls" \
+               task.ls_iterations=$ls || break; done ;;
     bench-dense) step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
     # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)

@@ -107,6 +107,11 @@ class TaskConfig:
     """Everything that defines the task. Frozen so no two tasks share a mutable default."""
 
     substeps: int = 10  # physics steps per 20 Hz control step (5 ms physics)
+    # MJX's line search is a scan of fixed length under vmap: every constraint-solver iteration
+    # pays all `ls_iterations` of it whether it converged or not (each evaluates three points
+    # over every constraint row). The MJCF's 8 is what every artifact so far was made with;
+    # fewer is issue 17's lever, kept only where the expert's success holds (NOTES.md, session 35).
+    ls_iterations: int = 8
     # The gripper command is open/close, as a parallel gripper's driver takes it: > 0 squeezes
     # with the full finger force, else opens. A behaviour-cloned policy's command near the
     # switch is graded (flow-matching samples around the expert's +-1), and the force-controlled
@@ -209,6 +214,7 @@ class WrenchTask:
         self.pairs = None if contact_phase is None else PHASE_PAIRS[int(contact_phase)]
         self.mj_model = build_mj_model(self.pairs)
         m = self.mj_model
+        m.opt.ls_iterations = int(self.config.ls_iterations)  # the C engine's model too (to_mujoco)
         name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
         G, B, J, C = (mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_BODY,
                       mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_CAMERA)

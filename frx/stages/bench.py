@@ -44,9 +44,12 @@ def stage(job) -> dict:
                 rows.append(r)
                 print(f"{name:>14} {t.contact_slots:>8} {PHASE_NAMES[k]:>7} {r['batch']:>6} "
                       f"{str(r['render']):>6} {r['steps_per_s']:>12.0f} {r['compile_s']:>10.1f}")
-    print(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}")
+    opt = task.mjx_model.opt
+    print(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}; solver iterations "
+          f"{int(opt.iterations)}, line-search iterations {int(opt.ls_iterations)}")
     result = {"throughput": rows, "contacts_per_env": contacts_per_env(task),
-              "substeps": task.config.substeps, "solver_iterations": int(task.mjx_model.opt.iterations)}
+              "substeps": task.config.substeps, "solver_iterations": int(task.mjx_model.opt.iterations),
+              "ls_iterations": int(task.mjx_model.opt.ls_iterations)}
     if b.bounds_batch:
         print(f"what bounds physics at {b.bounds_batch} envs ({result['contacts_per_env']} contact slots "
               f"per env, {task.config.substeps} substeps):")
