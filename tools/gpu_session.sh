@@ -9,7 +9,7 @@
 # expert demos = the expert success measurement), base, time-base (demos + base in a scratch run dir: train-base's
 # wall time), ablate-scratch (the recipe ablation there), ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
-# (the three at once, grouped), bench-ls / expert-ls (line-search settings: speed and expert success), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
+# (the three at once, grouped), bench-ls / expert-ls / solver-time (line-search settings: speed and expert success), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
 # compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
 # to those stages (EVAL_ARGS to base-rows too); ALG_ARGS to every Algorithm 1 step and evaluate,
@@ -134,7 +134,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
-  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base|ablate-scratch|expert-ls*) ;;
+  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base|ablate-scratch|expert-ls*|solver-time) ;;
     *) echo "== $name: not run (seed incomplete)"; return 0 ;; esac; fi
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
   local left=$(( DEADLINE - ($(date +%s) - START) ))
@@ -197,6 +197,9 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     expert-ls) for ls in ${LS_LIST:-8 4}; do [ "$ls" = 8 ] && continue
              step "expert-ls$ls" "${cli[@]}" collect-demos scale=$SCALE run_dir="$DEV/scratch_ls$ls" \
                task.ls_iterations=$ls || break; done ;;
+    # solver-time: the expert's first 300 control steps from SOLVER_ENVS (default 4,096) resets,
+    # contacts active (GRASP into ROTATE), per LS_LIST setting (tools/solver_iters.py time).
+    solver-time) step solver-time python3 tools/solver_iters.py time "${SOLVER_ENVS:-4096}" 300 ${LS_LIST:-8 4} ;;
     bench-dense) step bench-dense "${cli[@]}" bench scale=$SCALE camera.cast=dense "bench.batch_sizes=[4096]" \
              bench.render_only=true --json "$DEV/res/bench_dense.json" ;;
     # bench-policy: POLICY_BATCHES (default 2048) lists the env counts, POLICY_GROUPS (default 1)
