@@ -137,16 +137,34 @@ def test_merge_replaces_units_whole_keeps_home_files_and_refuses_missing_parts(t
     assert ds.delta(device, ds.read_list(dev / "home.list")) == []
 
 
-@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
-def test_gpu_session_runs_only_run_dir_free_steps_until_every_seed_part_came(tmp_path, monkeypatch):
-    """The driver itself: with seed2 missing it runs no stage, sends no state and exits 3; with
-    it, it seeds the run dir and (home.list carried) sends back only its own delta record."""
-    repo, home = tmp_path / "repo", tmp_path / "home"
+def _driver_repo(tmp_path: Path) -> tuple[Path, Path]:
+    """A checkout holding just the driver and its state tool, the wheels counted as installed,
+    and an empty home for `_run_dir`."""
+    repo = tmp_path / "repo"
     (repo / "tools").mkdir(parents=True)
     shutil.copy(ROOT / "tools/gpu_session.sh", repo / "tools")
     shutil.copy(ROOT / "tools/device_state.py", repo / "tools")
     (repo / ".device/site").mkdir(parents=True)
-    (repo / ".device/site/.ok").write_text("")  # the wheels count as installed
+    (repo / ".device/site/.ok").write_text("")
+    return repo, tmp_path / "home"
+
+
+def _logging_python3(tmp_path: Path) -> tuple[Path, Path]:
+    """A bin dir whose python3, as the driver calls it, only logs frx's CLI arguments (one line a
+    call); anything else it runs for real."""
+    fake, log = tmp_path / "bin", tmp_path / "frx_calls.log"
+    fake.mkdir()
+    (fake / "python3").write_text(f'#!/bin/bash\nif [ "$1 $2" = "-m frx.cli" ]; then shift 2; '
+                                  f'echo "$*" >> {log}; exit 0; fi\nexec {sys.executable} "$@"\n')
+    (fake / "python3").chmod(0o755)
+    return fake, log
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
+def test_gpu_session_runs_only_run_dir_free_steps_until_every_seed_part_came(tmp_path, monkeypatch):
+    """The driver itself: with seed2 missing it runs no stage, sends no state and exits 3; with
+    it, it seeds the run dir and (home.list carried) sends back only its own delta record."""
+    repo, home = _driver_repo(tmp_path)
     _run_dir(home)
     dev = repo / ".device"
     monkeypatch.setattr(ds, "PART", 30_000)
@@ -183,22 +201,11 @@ def test_gpu_session_gives_each_boundary_its_own_algorithm1_overrides(tmp_path, 
     (predictor1 = its three stages, fores1); each step's .done mark carries the hash of what it
     was given, so boundary 2's mark is the one ALG_ARGS alone always gave."""
     import hashlib
-    import sys
 
-    repo, home = tmp_path / "repo", tmp_path / "home"
-    (repo / "tools").mkdir(parents=True)
-    shutil.copy(ROOT / "tools/gpu_session.sh", repo / "tools")
-    shutil.copy(ROOT / "tools/device_state.py", repo / "tools")
-    (repo / ".device/site").mkdir(parents=True)
-    (repo / ".device/site/.ok").write_text("")
+    repo, home = _driver_repo(tmp_path)
     _run_dir(home)
     ds.seed(home, repo / ".device", first=10**9, each=10**9)
-    # python3 as the driver calls it: frx's CLI only logs its arguments; anything else is real.
-    fake, log = tmp_path / "bin", tmp_path / "frx_calls.log"
-    fake.mkdir()
-    (fake / "python3").write_text(f'#!/bin/bash\nif [ "$1 $2" = "-m frx.cli" ]; then shift 2; '
-                                  f'echo "$*" >> {log}; exit 0; fi\nexec {sys.executable} "$@"\n')
-    (fake / "python3").chmod(0o755)
+    fake, log = _logging_python3(tmp_path)
     both, one = "foresight.stochastic_labels=true", "foresight.terminal_noise=0.223"
     env = dict(os.environ, OUT=str(tmp_path / "out"), DEADLINE="200", PATH=f"{fake}:{os.environ['PATH']}",
                ALG_ARGS=both, ALG_ARGS_1=one)
@@ -227,23 +234,12 @@ def test_gpu_session_times_each_line_search_setting_before_the_seed_is_complete(
     """bench-ls / expert-ls read no run dir, so they run on a call whose seed is still in parts:
     bench-ls once per LS_LIST setting, expert-ls for every setting but the as-built 8, each in a
     scratch run dir of its own (the run's demos must not change)."""
-    import sys
-
-    repo, home = tmp_path / "repo", tmp_path / "home"
-    (repo / "tools").mkdir(parents=True)
-    shutil.copy(ROOT / "tools/gpu_session.sh", repo / "tools")
-    shutil.copy(ROOT / "tools/device_state.py", repo / "tools")
-    (repo / ".device/site").mkdir(parents=True)
-    (repo / ".device/site/.ok").write_text("")
+    repo, home = _driver_repo(tmp_path)
     _run_dir(home)
     monkeypatch.setattr(ds, "PART", 30_000)
     dirs = ds.seed(home, repo / ".device", first=70_000, each=10**9)
     shutil.rmtree(dirs[1])  # the second part has not come
-    fake, log = tmp_path / "bin", tmp_path / "frx_calls.log"
-    fake.mkdir()
-    (fake / "python3").write_text(f'#!/bin/bash\nif [ "$1 $2" = "-m frx.cli" ]; then shift 2; '
-                                  f'echo "$*" >> {log}; exit 0; fi\nexec {sys.executable} "$@"\n')
-    (fake / "python3").chmod(0o755)
+    fake, log = _logging_python3(tmp_path)
     env = dict(os.environ, OUT=str(tmp_path / "out"), DEADLINE="200", PATH=f"{fake}:{os.environ['PATH']}",
                LS_LIST="8 4 3")
     r = subprocess.run(["bash", "tools/gpu_session.sh", "bench-ls", "expert-ls", "base-rows"], cwd=repo,

@@ -48,8 +48,8 @@ def stage(job) -> dict:
     print(f"device: {jax.devices()[0]}; camera ray cast: {task.camera_config.cast}; solver iterations "
           f"{int(opt.iterations)}, line-search iterations {int(opt.ls_iterations)}")
     result = {"throughput": rows, "contacts_per_env": contacts_per_env(task),
-              "substeps": task.config.substeps, "solver_iterations": int(task.mjx_model.opt.iterations),
-              "ls_iterations": int(task.mjx_model.opt.ls_iterations)}
+              "substeps": task.config.substeps, "solver_iterations": int(opt.iterations),
+              "ls_iterations": int(opt.ls_iterations)}
     if b.bounds_batch:
         print(f"what bounds physics at {b.bounds_batch} envs ({result['contacts_per_env']} contact slots "
               f"per env, {task.config.substeps} substeps):")

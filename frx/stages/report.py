@@ -45,7 +45,6 @@ def stage_times(run_dir: Path, manifests: dict[str, dict]) -> dict[str, float]:
     run's `wall_time_s`: checkpoints carry the elapsed time) that one counts; residual runs
     trained as one grouped program ("trained_with_phases") count once, under one name."""
     walls: dict[str, float] = {}
-    groups: set[tuple] = set()
     for k, v in manifests.items():
         if not v.get("wall_time_s"):
             continue
@@ -55,18 +54,19 @@ def stage_times(run_dir: Path, manifests: dict[str, dict]) -> dict[str, float]:
             secs = float(m["wall_time_total_s"])
         elif k.startswith("residual/") and m.get("wall_time_s"):
             secs = max(secs, float(m["wall_time_s"]))
-        together = m.get("trained_with_phases") or []
-        if k.startswith("residual/") and len(together) > 1:
-            reward = Path(k).parent.name
-            name = f"residual/{reward}/phase_{'+'.join(str(x) for x in together)}"
-            if (reward, tuple(together)) in groups:
-                walls[name] = max(walls[name], round(secs, 1))
-                continue
-            groups.add((reward, tuple(together)))
-            k = name
-        walls[k] = round(secs, 1)
+        name = _stage_name(k, m)
+        walls[name] = max(walls[name], round(secs, 1)) if name != k and name in walls else round(secs, 1)
     walls["total"] = round(sum(walls.values()), 1)
     return walls
+
+
+def _stage_name(artifact: str, metrics: dict) -> str:
+    """The name a stage time goes under: the artifact's, or one name for residual runs trained
+    as one grouped program ("trained_with_phases")."""
+    together = metrics.get("trained_with_phases") or []
+    if artifact.startswith("residual/") and len(together) > 1:
+        return f"residual/{Path(artifact).parent.name}/phase_{'+'.join(str(x) for x in together)}"
+    return artifact
 
 
 def stage_devices(run_dir: Path, manifests: dict[str, dict], walls: dict[str, float]) -> dict[str, str]:
@@ -88,11 +88,7 @@ def stage_devices(run_dir: Path, manifests: dict[str, dict], walls: dict[str, fl
                 add(k, r.get("device"))
     else:
         for k, v in manifests.items():
-            m = _json(run_dir / k / "metrics.json") or {}
-            together = m.get("trained_with_phases") or []
-            if k.startswith("residual/") and len(together) > 1:
-                k = f"residual/{Path(k).parent.name}/phase_{'+'.join(str(x) for x in together)}"
-            add(k, v.get("device"))
+            add(_stage_name(k, _json(run_dir / k / "metrics.json") or {}), v.get("device"))
     return {k: " + ".join(seen[k]) for k in walls if k in seen}
 
 
