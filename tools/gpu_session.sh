@@ -70,11 +70,17 @@ fi
 # The seed leaves demos.npz out (hundreds of MB at paper scale), so a fresh machine seeded after
 # `demos` but before `base` or `ablate` finished would refuse them: collect the demos again there
 # (the same keys give the same episodes and banks; ~3 min at paper scale).
+# `reproduce` leaves no .done marks: there the bases' manifest says whether train-base still needs them.
 for s in "$@"; do
   case $s in base|ablate)
     if [ -f "$RUN/.done-demos" ] && [ ! -f "$RUN/demos/demos.npz" ] && [ ! -f "$RUN/.done-$s" ]; then
       rm -f "$RUN/.done-demos" "$RUN/demos/manifest.json"
       echo "== demos/demos.npz is not in the seed and $s still needs it: demos run again"
+    fi ;;
+  reproduce)
+    if [ -f "$RUN/demos/manifest.json" ] && [ ! -f "$RUN/demos/demos.npz" ] && [ ! -f "$RUN/base/manifest.json" ]; then
+      rm -f "$RUN/.done-demos" "$RUN/demos/manifest.json"
+      echo "== demos/demos.npz is not in the seed and reproduce's train-base still needs it: demos run again"
     fi ;;
   esac
 done
