@@ -137,6 +137,38 @@ def test_merge_replaces_units_whole_keeps_home_files_and_refuses_missing_parts(t
     assert ds.delta(device, ds.read_list(dev / "home.list")) == []
 
 
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_stash_keeps_the_run_dir_in_a_ref_no_branch_reaches_and_unstash_restores_it(tmp_path):
+    """Session 36 found home fresh and its ignored run dir gone, .git intact: the state lives on
+    in refs/frx/state/<home>, outside every branch, the latest only."""
+    repo = tmp_path / "repo"
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    home = tmp_path / "paper"
+    _run_dir(home)
+    first = ds.stash(home, repo)
+    sent = ds.inventory(home)  # what seed would send: no demos.npz, no checkpoints
+    (home / "run/eval/table.md").write_bytes(b"|y|")
+    sent["run/eval/table.md"] = ds.inventory(home)["run/eval/table.md"]
+    second = ds.stash(home, repo)
+    git = ["git", "-C", str(repo)]
+    refs = subprocess.run([*git, "for-each-ref", "--format=%(refname) %(objectname)"],
+                          capture_output=True, text=True, check=True).stdout.split("\n")
+    assert refs[0] == f"refs/frx/state/paper {second}" and refs[1:] == [""]  # no branch holds it
+    parents = subprocess.run([*git, "rev-list", "--count", second], capture_output=True, text=True,
+                             check=True).stdout.strip()
+    assert first != second and parents == "1"  # each stash replaces the last
+    fingerprint = (home / "run/demos/demos.npz.fingerprint").read_bytes()  # stash records it
+    shutil.rmtree(home)
+    merged = ds.unstash(home, repo, tmp_path / "dev")
+    assert "run/base" in merged
+    assert ds.inventory(home) == sent  # every sent file, mtimes to the second
+    assert (home / "run/eval/table.md").read_bytes() == b"|y|"
+    assert not (home / "run/demos/demos.npz").exists() and not (home / "run/base/ckpt").exists()
+    assert (home / "run/demos/demos.npz.fingerprint").read_bytes() == fingerprint
+    with pytest.raises(SystemExit, match="no stash"):
+        ds.unstash(tmp_path / "other", repo)
+
+
 def _driver_repo(tmp_path: Path) -> tuple[Path, Path]:
     """A checkout holding just the driver and its state tool, the wheels counted as installed,
     and an empty home for `_run_dir`."""

@@ -9,6 +9,9 @@ back at most ~64 MiB, while a paper-scale run directory is ~80 MB compressed (se
     python tools/device_state.py delta --root .device --home-list .device/home.list
     # at home: a call's returned parts merged into the home run directory
     python tools/device_state.py merge --home runs/gpu --parts <files_at>
+    # at home: the run directory kept in a git ref outside every branch, and back
+    python tools/device_state.py stash --home runs/gpu
+    python tools/device_state.py unstash --home runs/gpu
 
 Three ideas, each because of one limit:
 - **Seed over several calls.** `seed` splits the home run directory (tar.gz) into 15 MB parts
@@ -24,6 +27,11 @@ Three ideas, each because of one limit:
   .done marks, a stage still without its manifest) go file by file.
 - **Never half a state.** `merge` refuses parts that are not all there (the device dropped
   some: its return limit), and extracts into a scratch folder before touching home.
+- **Home can be fresh too.** The run directory is ignored by git, and session 36 found this
+  machine fresh: the paper-scale run dir of sessions 31-33 (tens of GPU minutes) was gone while
+  the repository's .git had come through whole. `stash` writes what `seed` would send (the
+  same left-out files) as one blob under `refs/frx/state/<home>`, a ref no branch reaches: never
+  in a checkout or a clone of main, and each stash replaces the last (no history kept).
 
 Hand-written because no library moves a directory through two size-capped one-way channels."""
 
@@ -33,6 +41,7 @@ import argparse
 import io
 import json
 import shutil
+import subprocess
 import sys
 import tarfile
 import tempfile
@@ -224,6 +233,46 @@ def merge(home: Path, parts_dir: Path, dev: Path | None = None) -> list[str]:
     return merged
 
 
+STASH_REF = "refs/frx/state/"
+
+
+def _git(repo: Path, *args: str, data: bytes | None = None) -> bytes:
+    return subprocess.run(["git", "-C", str(repo), *args], input=data, capture_output=True,
+                          check=True).stdout
+
+
+def stash(home: Path, repo: Path) -> str:
+    """home's run dir (as `seed` sends it) into the ref refs/frx/state/<home's name>; returns
+    the commit. One commit, no parent: the ref holds the latest state only."""
+    if not (home / "run").is_dir():
+        raise SystemExit(f"device_state: error: {home / 'run'} is not a run directory")
+    record_stand_ins(home)
+    blob = _git(repo, "hash-object", "-w", "--stdin", data=_tar_gz(home, ["run"])).decode().strip()
+    tree = _git(repo, "mktree", data=f"100644 blob {blob}\tstate.tar.gz\n".encode()).decode().strip()
+    files = len(inventory(home))
+    commit = _git(repo, "commit-tree", tree, "-m", f"frx run-dir state of {home} ({files} files)",
+                  ).decode().strip()
+    _git(repo, "update-ref", STASH_REF + home.name, commit)
+    return commit
+
+
+def unstash(home: Path, repo: Path, dev: Path | None = None) -> list[str]:
+    """The stashed state merged into home (as a call's returned parts would be)."""
+    ref = STASH_REF + home.name
+    try:
+        blob = _git(repo, "cat-file", "blob", f"{ref}:state.tar.gz")
+    except subprocess.CalledProcessError:
+        raise SystemExit(f"device_state: error: no stash {ref} in {repo}") from None
+    with tempfile.TemporaryDirectory() as tmp:
+        parts = Path(tmp)
+        chunks = split_parts(blob)
+        listing = "".join(f"{name} {len(data)}\n" for name, data in chunks)
+        for name, data in chunks:
+            (parts / name).write_bytes(data)
+        (parts / "state.parts").write_text(listing)
+        return merge(home, parts, dev)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -239,6 +288,12 @@ def main(argv: list[str] | None = None) -> None:
     m.add_argument("--home", type=Path, required=True)
     m.add_argument("--parts", type=Path, required=True)
     m.add_argument("--dev", type=Path, default=Path(".device"), help="where home.list is rewritten")
+    for name, what in (("stash", "home run dir -> git ref refs/frx/state/<home's name>"),
+                       ("unstash", "that ref -> home run dir (merged)")):
+        t = sub.add_parser(name, help=what)
+        t.add_argument("--home", type=Path, required=True)
+        t.add_argument("--repo", type=Path, default=Path(__file__).resolve().parents[1])
+        t.add_argument("--dev", type=Path, default=Path(".device"), help="where home.list is rewritten")
     a = ap.parse_args(argv)
     if a.cmd == "seed":
         wheels = sum(p.stat().st_size for p in a.wheelhouse.glob("*")) if a.wheelhouse.is_dir() else 0
@@ -252,8 +307,12 @@ def main(argv: list[str] | None = None) -> None:
         home = read_list(a.home_list) if a.home_list.is_file() else {}
         for unit in delta(a.root, home):
             print(unit)
+    elif a.cmd == "stash":
+        commit = stash(a.home, a.repo)
+        size = int(_git(a.repo, "cat-file", "-s", f"{commit}:state.tar.gz"))
+        print(f"stashed {a.home} as {STASH_REF}{a.home.name} = {commit[:12]} ({size / 1e6:.1f} MB)")
     else:
-        merged = merge(a.home, a.parts, a.dev)
+        merged = merge(a.home, a.parts, a.dev) if a.cmd == "merge" else unstash(a.home, a.repo, a.dev)
         cache = [u for u in merged if u.startswith("jaxcache/")]
         shown = [u for u in merged if u not in cache and not u.startswith("run/.done")]
         print(f"merged into {a.home}: {len(shown)} units/files, {len(merged) - len(shown) - len(cache)} "
