@@ -114,7 +114,7 @@ def status(ctx: typer.Context, run_dir: Path = typer.Argument(..., help="a run d
     is stale when its inputs changed, when the config it was made with differs, or when
     something it was made from is stale itself; exactly what `backward` would redo."""
     from frx import manifest
-    from frx.config import select
+    from frx.config import at_phase, select
     from frx.stages import status as stage
 
     if not run_dir.is_dir():
@@ -124,7 +124,7 @@ def status(ctx: typer.Context, run_dir: Path = typer.Argument(..., help="a run d
     overrides = ([f"scale={scale}"] if scale and not any(a.startswith("scale=") for a in ctx.args)
                  else []) + list(ctx.args) + [f"run_dir={run_dir}"]
     cfg = _setup(config, overrides, debug) if scale or ctx.args else None
-    rs = stage.rows(run_dir, (lambda keys: select(cfg, keys)) if cfg is not None else None)
+    rs = stage.rows(run_dir, (lambda keys, k: select(at_phase(cfg, k), keys)) if cfg is not None else None)
     typer.echo(json.dumps(rs, indent=2) if as_json else stage.table(rs))
 
 

@@ -171,6 +171,27 @@ def _drop_late_defaults(key: str, value):
     return out
 
 
+def terminal_noise(cfg: DictConfig) -> float:
+    """The terminal noise phase `cfg.phase`'s collect-terminals runs with (0 off the boundaries
+    foresight.terminal_noise_phases names)."""
+    f = cfg.foresight
+    return float(f.terminal_noise) if int(cfg.phase) in list(f.terminal_noise_phases) else 0.0
+
+
+# Keys a phase's job takes from other keys as well: their value for cfg.phase is what its stage
+# runs with and its manifest records.
+PER_PHASE = {"foresight.terminal_noise": terminal_noise}
+
+
+def at_phase(cfg: DictConfig, k: int | None) -> DictConfig:
+    """cfg as phase k's job is given it (`--phase k`); None: cfg itself."""
+    if k is None:
+        return cfg
+    out = cfg.copy()
+    out.phase = k
+    return out
+
+
 def select(cfg: DictConfig, keys: list[str]) -> dict:
     """{key: resolved value} for dotted keys (what a stage's manifest records it was made with).
     The key `scene` gives the fingerprint of the task's scene file (assets/*.xml: geometry and
@@ -183,7 +204,7 @@ def select(cfg: DictConfig, keys: list[str]) -> dict:
 
             out[k] = manifest.fingerprint(ASSET)
             continue
-        v = OmegaConf.select(cfg, k)
+        v = PER_PHASE[k](cfg) if k in PER_PHASE else OmegaConf.select(cfg, k)
         v = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
         if k in LATE_DEFAULTS and v == LATE_DEFAULTS[k]:
             continue  # a late key named on its own, at its old value: recorded as before it existed

@@ -205,6 +205,13 @@ class Foresight:
     # successful grasps span 81.6-100.6 mm (p10-p90). 0: the base alone (Algorithm 2 as written).
     terminal_noise: float = num(0.0, ge=0, le=10, doc="std of a zero-mean residual on the base "
                                 "in collect-terminals (0: the base alone)")
+    # The boundaries k (k -> k+1) whose collect-terminals runs under terminal_noise; elsewhere the
+    # base alone. Per boundary because the residuals differ there (NOTES.md, session 34): GRASP's
+    # leaves the base's grasps (the predictor must see such states), INSERT's ends inside the
+    # base's own spread, where noise only makes the collection slower. A boundary's manifest
+    # records the noise it ran with (config.select), so changing another's leaves it done.
+    terminal_noise_phases: list[int] = num([1, 2], ge=1, le=2, doc="boundaries k whose terminal "
+                                           "states are collected under terminal_noise")
     k_rep: int = num(5, gt=0, le=100, doc="label rollouts per terminal state")
     # true: label-rollouts sample pi_{k+1}'s residual from its Gaussian policy (its learned std),
     # so the K_rep rollouts from one state are independent draws and kappa / K_rep estimates a

@@ -48,7 +48,7 @@ def test_an_edited_scene_file_makes_what_was_made_from_it_stale(tmp_path, monkey
     scene.write_bytes(wrench_task.ASSET.read_bytes())
     monkeypatch.setattr(wrench_task, "ASSET", scene)
     cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
-    conf = lambda keys: config.select(cfg, keys)  # noqa: E731
+    conf = lambda keys, k=None: config.select(config.at_phase(cfg, k), keys)  # noqa: E731
     run = tmp_path / "run"
     (run / "demos").mkdir(parents=True)
     (run / "demos" / "demos.npz").write_bytes(b"v1")
@@ -80,7 +80,7 @@ def test_a_left_out_demo_dataset_keeps_the_bases_up_to_date_by_its_fingerprint(t
 
     run = tmp_path / "run"
     cfg = config.load("wrench", ["scale=smoke", f"run_dir={run}"])
-    conf = lambda keys: config.select(cfg, keys)  # noqa: E731
+    conf = lambda keys, k=None: config.select(config.at_phase(cfg, k), keys)  # noqa: E731
     (run / "demos").mkdir(parents=True)
     demos = run / "demos" / "demos.npz"
     demos.write_bytes(b"v1")
@@ -99,3 +99,31 @@ def test_a_left_out_demo_dataset_keeps_the_bases_up_to_date_by_its_fingerprint(t
     demos.unlink()
     with pytest.raises(errors.Refused, match=r"left out of this run directory.*collect-demos --force"):
         pipeline.execute(pipeline.STAGES["train-base"], [cfg], force=True)
+
+
+def test_terminal_noise_is_recorded_per_boundary_so_one_boundarys_change_leaves_the_other_done(tmp_path):
+    """foresight.terminal_noise_phases: each boundary's collect-terminals records the noise it
+    ran with (none off the listed boundaries), and `frx status` judges each by its own."""
+    from frx import config, pipeline
+
+    run = tmp_path / "run"
+    given = ["foresight.terminal_noise=0.3", "foresight.terminal_noise_phases=[1]"]
+    keys = list(pipeline.STAGES["collect-terminals"].keys)
+    for k in (1, 2):
+        cfg = config.load("wrench", ["scale=smoke", f"run_dir={run}", *given, f"phase={k}"])
+        out = run / f"terminals/phase_{k}"
+        out.mkdir(parents=True)
+        manifest.write(out, "collect-terminals", config.select(cfg, keys), [], {}, 1.0)
+    made = {k: json.loads((run / f"terminals/phase_{k}/manifest.json").read_text())["config"] for k in (1, 2)}
+    assert made[1]["foresight.terminal_noise"] == 0.3 and "foresight.terminal_noise" not in made[2]
+
+    def states(*overrides):
+        r = subprocess.run([sys.executable, "-m", "frx.cli", "status", str(run), "--json", "scale=smoke",
+                            *overrides], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        rows = {x["path"]: x["state"] for x in json.loads(r.stdout)}
+        return rows["terminals/phase_1"], rows["terminals/phase_2"]
+
+    assert states(*given) == ("done", "done")
+    assert states("foresight.terminal_noise=0.4", given[1]) == ("stale", "done")
+    assert states(given[0], "foresight.terminal_noise_phases=[1,2]") == ("done", "stale")

@@ -17,7 +17,7 @@ import jax.numpy as jp
 import numpy as np
 from tqdm import tqdm
 
-from frx import parallel
+from frx import config, parallel
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
 from frx.stages.evaluate import padded_bank, renderer, sampler
@@ -95,9 +95,10 @@ def stage(job) -> dict:
     top_up = state_io.load(job.path(bank(k + 1))) if f.top_up_with_expert else None
     starts = state_io.load(job.path(bank(k)))
     method = chained(bases, None, task, net)
-    if float(f.terminal_noise) > 0:  # the base under a zero-mean residual's exploration noise
+    noise = config.terminal_noise(job.cfg)
+    if noise > 0:  # the base under a zero-mean residual's exploration noise
         method = chained(bases, (zero_residual(task, net),) * 3, task, net)._replace(
-            residual_noise=np.float32(f.terminal_noise))
+            residual_noise=np.float32(noise))
     m = run(task, make_rollout(int(f.batch)), method, starts, k - 1,
             int(f.terminals), int(f.batch), int(job.cfg.seed), job.out,
             max_batches=int(f.max_batches), top_up=top_up)

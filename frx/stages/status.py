@@ -23,8 +23,9 @@ def _metric(m: dict) -> str:
 
 
 def rows(run_dir: Path, conf=None) -> list[dict]:
-    """One row per artifact of the pipeline's graph. `conf(keys) -> {key: value}` gives the
-    current config; with it, an artifact made with other values for its keys is stale too."""
+    """One row per artifact of the pipeline's graph. `conf(keys, phase) -> {key: value}` gives
+    the current config as that phase's job gets it (phase None: the shared one); with it, an
+    artifact made with other values for its keys is stale too."""
     out, stale_dirs = [], set()
     for node in pipeline.graph():  # upstream before downstream, so staleness flows down
         phase, stage, rel = node.k, node.label, node.rel
@@ -49,12 +50,10 @@ def rows(run_dir: Path, conf=None) -> list[dict]:
                 made = m.get("config", {})
                 # keys the stage records now that this manifest predates (e.g. `scene`); a key
                 # added later is not recorded at its old value (config.LATE_DEFAULTS)
-                why += [f"config {k}: not recorded" for k in conf(list(pipeline.STAGES[node.stage].keys))
-                        if k not in made]
-                now = conf(list(made))
-                # A stage's phase and reward come from its command, not from the shared config.
-                if "phase" in now and phase is not None:
-                    now["phase"] = phase
+                keys = list(pipeline.STAGES[node.stage].keys)
+                why += [f"config {k}: not recorded" for k in conf(keys, phase) if k not in made]
+                now = conf(list(made), phase)
+                # A stage's reward comes from its command, not from the shared config.
                 if "reward" in now and node.reward is not None:
                     now["reward"] = node.reward
                 why += [f"config {k}: {m['config'][k]} -> {now[k]}" for k in m.get("config", {})
