@@ -64,23 +64,25 @@ def test_a_late_key_at_its_default_leaves_what_manifests_record_unchanged():
 
 
 def test_a_late_key_named_on_its_own_is_recorded_only_off_its_default():
-    """foresight.terminal_noise (session 33) is one of collect-terminals' own keys: at 0 its
-    manifests record what they did before it existed; set, it is recorded."""
+    """foresight.terminal_noise (session 33) is one of collect-terminals' own keys: at 0
+    (Algorithm 2 as written) its manifests record what they did before it existed; set, as the
+    wrench config sets it (session 36), it is recorded."""
     from frx.pipeline import STAGES
 
     keys = list(STAGES["collect-terminals"].keys)
     assert "foresight.terminal_noise" in keys
-    cfg = config.load("wrench", ["scale=smoke"])
+    written = ["scale=smoke", "foresight.terminal_noise=0", "foresight.stochastic_labels=false"]
+    cfg = config.load("wrench", written)
     assert "foresight.terminal_noise" not in config.select(cfg, keys)
     assert config.select(cfg, ["foresight"])["foresight"].keys() == \
         {f for f in cfg.foresight if f not in ("terminal_noise", "stochastic_labels")}
-    noisy = config.load("wrench", ["scale=smoke", "foresight.terminal_noise=0.6"])
-    assert config.select(noisy, keys)["foresight.terminal_noise"] == 0.6
-    assert config.select(noisy, ["foresight"])["foresight"]["terminal_noise"] == 0.6
+    noisy = config.load("wrench", ["scale=smoke"])
+    assert config.select(noisy, keys)["foresight.terminal_noise"] == 0.223
+    assert config.select(noisy, ["foresight"])["foresight"]["terminal_noise"] == 0.223
     # label-rollouts' foresight.stochastic_labels (session 34) likewise
     label_keys = list(STAGES["label-rollouts"].keys)
     assert "foresight.stochastic_labels" not in config.select(cfg, label_keys)
-    sampled = config.load("wrench", ["scale=smoke", "foresight.stochastic_labels=true"])
+    sampled = config.load("wrench", ["scale=smoke"])
     assert config.select(sampled, label_keys)["foresight.stochastic_labels"] is True
 
 
