@@ -51,9 +51,10 @@ class Task:
     clearance: float = num(0.0012, gt=0, lt=0.002, allowed="(0, 0.002) m",
                            doc="total jaw-to-flat clearance, m")
     # MJX line-search iterations per constraint-solver iteration (TaskConfig.ls_iterations:
-    # under vmap each solver iteration pays all of them). 8, the MJCF's, is what every artifact
-    # so far was made with (a late default: left out of manifests at 8).
-    ls_iterations: int = num(8, gt=0, le=50, doc="MJX line-search iterations per solver iteration")
+    # under vmap each solver iteration pays all of them). 4 since session 36 (H200, 4,096 envs:
+    # 1.32x physics, 1.20x with cameras; the expert's paper-scale success 96.3 vs 96.2 %); 8 is
+    # the MJCF's, what run dirs before it were made with (a late default: left out of manifests).
+    ls_iterations: int = num(4, gt=0, le=50, doc="MJX line-search iterations per solver iteration")
 
 
 @dataclass

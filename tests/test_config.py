@@ -87,20 +87,20 @@ def test_a_late_key_named_on_its_own_is_recorded_only_off_its_default():
 
 
 def test_line_search_iterations_reach_both_engines_and_are_recorded_only_off_the_mjcf_value():
-    """task.ls_iterations (session 35, issue 17's lever): the built task's MJX model and the C
-    engine's model both take it; at the MJCF's 8 every manifest records what it did before the
-    key existed (the paper-scale run dir stays up to date), any other value is recorded."""
+    """task.ls_iterations (session 35, issue 17's lever; 4 by default since session 36): the
+    built task's MJX model and the C engine's model both take it; at the MJCF's 8 a manifest
+    records what it did before the key existed, any other value is recorded."""
     from frx import build
     from frx.pipeline import STAGES
     from frx.sim.wrench_task import build_mj_model
 
-    assert build_mj_model().opt.ls_iterations == 8  # the MJCF's value is the default's
+    assert build_mj_model().opt.ls_iterations == 8  # the MJCF's value: the late default
     keys = list(STAGES["collect-demos"].keys)
+    mjcf = config.load("wrench", ["scale=smoke", "task.ls_iterations=8"])
+    assert "ls_iterations" not in config.select(mjcf, keys)["task"]
     cfg = config.load("wrench", ["scale=smoke"])
-    assert "ls_iterations" not in config.select(cfg, keys)["task"]
-    fewer = config.load("wrench", ["scale=smoke", "task.ls_iterations=4"])
-    assert config.select(fewer, keys)["task"]["ls_iterations"] == 4
-    task = build.make_task(fewer)
+    assert config.select(cfg, keys)["task"]["ls_iterations"] == 4
+    task = build.make_task(cfg)
     assert task.mjx_model.opt.ls_iterations == 4 and task.mj_model.opt.ls_iterations == 4
     assert task.for_phase(0).mjx_model.opt.ls_iterations == 4  # the phase models too
-    assert build.make_task(cfg).mjx_model.opt.ls_iterations == 8
+    assert build.make_task(mjcf).mjx_model.opt.ls_iterations == 8

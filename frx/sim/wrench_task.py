@@ -109,9 +109,9 @@ class TaskConfig:
     substeps: int = 10  # physics steps per 20 Hz control step (5 ms physics)
     # MJX's line search is a scan of fixed length under vmap: every constraint-solver iteration
     # pays all `ls_iterations` of it whether it converged or not (each evaluates three points
-    # over every constraint row). The MJCF's 8 is what every artifact so far was made with;
-    # fewer is issue 17's lever, kept only where the expert's success holds (NOTES.md, session 35).
-    ls_iterations: int = 8
+    # over every constraint row). The MJCF says 8; 4 keeps the expert's success and the C-engine
+    # parity and runs 1.2-1.3x faster on the GPU (NOTES.md, sessions 35-36).
+    ls_iterations: int = 4
     # The gripper command is open/close, as a parallel gripper's driver takes it: > 0 squeezes
     # with the full finger force, else opens. A behaviour-cloned policy's command near the
     # switch is graded (flow-matching samples around the expert's +-1), and the force-controlled
