@@ -69,6 +69,15 @@ class Job:
     def inputs(self) -> list[Path]:
         return [self.path(r) for r in self.stage.reads(self)]
 
+    @cached_property
+    def resume_key(self) -> str:
+        """What a stage's partial work kept on disk (frx.batches) must have been made under:
+        its config keys and its inputs' fingerprints, as its manifest will record them."""
+        from frx import config, manifest
+
+        return manifest.config_hash({"config": config.select(self.cfg, list(self.stage.keys)),
+                                     "inputs": [manifest.fingerprint(p) for p in self.inputs]})
+
     @property
     def task(self):
         from frx.build import make_task

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jp
 import numpy as np
+import pytest
 
 from frx.foresight.calibration import quality
 from frx.foresight.predictor import FitConfig, ForesightPredictor, binomial_nll, fit, predict
@@ -109,3 +110,85 @@ def test_label_rollouts_count_each_state_k_rep_times_with_a_padded_batch(tmp_pat
     assert sizes == [batch]
     np.testing.assert_array_equal(kappa, np.minimum(np.arange(n) % 6, 5))
     assert m["kappa_histogram"] == np.bincount(kappa, minlength=k_rep + 1).tolist()
+
+
+class _Killed(Exception):
+    pass
+
+
+def _keyed_rollout(calls: list, kill_at: int | None = None):
+    """A rollout whose outcomes depend on its key (a batch's keys come from its index alone),
+    counting its calls and raising at call `kill_at` (a device call cut mid-stage)."""
+    from types import SimpleNamespace
+
+    def rollout(method, start, key):
+        calls.append(1)
+        if kill_at is not None and len(calls) == kill_at:
+            raise _Killed
+        ids = np.asarray(start["variant"])
+        ok = (ids + int(np.asarray(key, np.uint64).sum()) % 3) % 3 != 0
+        return SimpleNamespace(final=SimpleNamespace(success=jp.asarray(ok), variant=jp.asarray(ids),
+                                                     nan_resets=jp.asarray(ids % 2, jp.int32)))
+    return rollout
+
+
+def test_batched_stages_resume_at_the_first_batch_a_killed_run_left(tmp_path, monkeypatch):
+    """A device call cut in the middle of a batched stage (session 36: label-rollouts after 6 of
+    7 batches) keeps its finished batches: the run again rolls out only the rest and writes what
+    an uninterrupted run writes; kept batches under another key (config, inputs) are not used,
+    and a finished stage leaves none behind."""
+    from types import SimpleNamespace
+
+    from frx.batches import Kept
+    from frx.stages import collect_terminals, label_rollouts
+
+    def same(a, b, files):
+        for f in files:
+            x, y = np.load(a / f), np.load(b / f)
+            assert x.files == y.files and all(np.array_equal(x[k], y[k]) for k in x.files), f
+
+    monkeypatch.setattr(label_rollouts, "_starts", lambda task: lambda rows, phase, key: rows)
+    terminals = {"variant": np.arange(7, dtype=np.int32)}
+    args = (None, None, terminals, 1, 2, 6, 0)  # k_rep 2, batch 6: 3 states a batch, 3 batches
+    label = lambda calls, out, key=None, kill_at=None: label_rollouts.run(  # noqa: E731
+        None, lambda size: _keyed_rollout(calls, kill_at), *args[1:], out,
+        kept=None if key is None else Kept(out / "ckpt", key))
+    whole = label([], tmp_path / "a")
+    with pytest.raises(_Killed):
+        label([], tmp_path / "b", "k1", kill_at=3)
+    assert len(Kept(tmp_path / "b" / "ckpt", "k1")) == 2
+    calls = []
+    m = label(calls, tmp_path / "b", "k1")
+    assert len(calls) == 1 and m["resumed_batches"] == 2
+    same(tmp_path / "a", tmp_path / "b", ["labels.npz"])
+    assert m["nan_resets"] == whole["nan_resets"] > 0 and m["kappa_histogram"] == whole["kappa_histogram"]
+    assert not (tmp_path / "b" / "ckpt").exists()
+    with pytest.raises(_Killed):
+        label([], tmp_path / "c", "k1", kill_at=3)
+    calls = []
+    assert label(calls, tmp_path / "c", "k2")["resumed_batches"] == 0 and len(calls) == 3  # another key
+
+    # collect-terminals: batches until `keep` successes, each kept with its states and images.
+    monkeypatch.setattr(collect_terminals, "sampler", lambda task, b: lambda bank, phase, key: bank)
+    monkeypatch.setattr(collect_terminals, "padded_bank", lambda bank: bank)
+    monkeypatch.setattr(collect_terminals, "renderer", lambda task: lambda final: {
+        "third": np.asarray(final.variant) * 10, "wrist": np.asarray(final.variant) * 100})
+    monkeypatch.setattr(collect_terminals.state_io, "to_arrays",
+                        lambda final: {"variant": np.asarray(final.variant)})
+    bank = {"variant": np.arange(6, dtype=np.int32)}
+    method = SimpleNamespace(residual_noise=np.float32(0))
+    collect = lambda calls, out, key=None, kill_at=None: collect_terminals.run(  # noqa: E731
+        None, _keyed_rollout(calls, kill_at), method, bank, 0, 10, 6, 0, out,
+        kept=None if key is None else Kept(out / "ckpt", key))
+    calls = []
+    whole = collect(calls, tmp_path / "d")
+    assert len(calls) == 3 and whole["kept"] == 10  # 4 of 6 succeed a batch
+    with pytest.raises(_Killed):
+        collect([], tmp_path / "e", "k", kill_at=3)
+    calls = []
+    m = collect(calls, tmp_path / "e", "k")
+    assert len(calls) == 1 and m["resumed_batches"] == 2
+    counts = ("kept", "attempts", "nan_resets")
+    assert {k: m[k] for k in counts} == {k: whole[k] for k in counts}
+    same(tmp_path / "d", tmp_path / "e", ["terminals.npz", "images.npz"])
+    assert not (tmp_path / "e" / "ckpt").exists()

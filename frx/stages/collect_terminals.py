@@ -18,16 +18,19 @@ import numpy as np
 from tqdm import tqdm
 
 from frx import config, parallel
+from frx.batches import Kept
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
 from frx.stages.evaluate import padded_bank, renderer, sampler
 
 SEED_OFFSET = 2_000_029  # start/rollout keys of this stage, apart from training and evaluation
+STATE = "state."  # a kept batch's terminal-state arrays, beside its images and counts
 
 
 def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, batch: int, seed: int,
-        out_dir: Path, max_batches: int = 64, top_up: dict | None = None) -> dict:
-    """phase: 0-based. Rolls batches of `batch` episodes until `keep` successes (or max_batches).
+        out_dir: Path, max_batches: int = 64, top_up: dict | None = None, kept: Kept | None = None) -> dict:
+    """phase: 0-based. Rolls batches of `batch` episodes until `keep` successes (or max_batches);
+    `kept`: batches a killed run finished, read back instead of rolled out.
 
     `top_up` (smoke scale only, where the bases are barely trained): fill a shortfall with the
     expert's states at the same boundary, counted apart in the metrics."""
@@ -39,19 +42,30 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     attempts = successes = nan_resets = 0
     t0 = time.time()
     bar = tqdm(total=keep, desc=f"collect-terminals phase {phase + 1}", unit="state")
+    resumed = 0
     for i in range(max_batches):
-        k_start, k_roll = jax.random.split(jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i))
-        final = rollout(method, parallel.shard_envs(sample(bank, k_start), batch), k_roll).final
-        ok = np.asarray(final.success)
-        attempts += ok.size
-        successes += int(ok.sum())
-        nan_resets += int(np.asarray(final.nan_resets).sum())
-        if ok.any():
-            imgs = images(final)
-            states.append({k: v[ok] for k, v in state_io.to_arrays(final).items()})
-            third.append(np.asarray(imgs["third"])[ok])
-            wrist.append(np.asarray(imgs["wrist"])[ok])
-        bar.update(min(int(ok.sum()), keep - bar.n))
+        got = kept.get(i) if kept is not None else None
+        resumed += got is not None
+        if got is None:
+            k_start, k_roll = jax.random.split(jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i))
+            final = rollout(method, parallel.shard_envs(sample(bank, k_start), batch), k_roll).final
+            ok = np.asarray(final.success)
+            got = {"attempts": np.asarray(ok.size), "nan_resets": np.asarray(final.nan_resets).sum()}
+            if ok.any():
+                imgs = images(final)
+                got |= {STATE + k: v[ok] for k, v in state_io.to_arrays(final).items()}
+                got |= {"third": np.asarray(imgs["third"])[ok], "wrist": np.asarray(imgs["wrist"])[ok]}
+            if kept is not None:
+                kept.put(i, got)
+        attempts += int(got["attempts"])
+        nan_resets += int(got["nan_resets"])
+        won = len(got["third"]) if "third" in got else 0
+        successes += won
+        if won:
+            states.append({k[len(STATE):]: v for k, v in got.items() if k.startswith(STATE)})
+            third.append(got["third"])
+            wrist.append(got["wrist"])
+        bar.update(min(won, keep - bar.n))
         if successes >= keep:
             break
     bar.close()
@@ -78,8 +92,10 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     metrics = {"phase": phase + 1, "kept": min(successes, keep), "wanted": keep, "attempts": attempts,
                "base_success_rate": (successes - from_expert) / attempts, "from_expert": from_expert,
                "nan_resets": nan_resets, "terminal_noise": round(float(method.residual_noise), 6),
-               "wall_time_s": time.time() - t0}
+               "wall_time_s": time.time() - t0, "resumed_batches": resumed}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    if kept is not None:
+        kept.clear()
     return metrics
 
 
@@ -101,7 +117,7 @@ def stage(job) -> dict:
             residual_noise=np.float32(noise))
     m = run(task, make_rollout(int(f.batch)), method, starts, k - 1,
             int(f.terminals), int(f.batch), int(job.cfg.seed), job.out,
-            max_batches=int(f.max_batches), top_up=top_up)
+            max_batches=int(f.max_batches), top_up=top_up, kept=Kept(job.out / "ckpt", job.resume_key))
     print(f"collect-terminals phase {k}: kept {m['kept']} of {m['wanted']} "
           f"(base success {m['base_success_rate']:.3f} over {m['attempts']} episodes"
           + (f", residual noise {m['terminal_noise']}" if m["terminal_noise"] else "")

@@ -14,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from frx import parallel
+from frx.batches import Kept
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
 
@@ -35,9 +36,9 @@ def _starts(task: WrenchTask):
 
 
 def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int, k_rep: int,
-        batch: int, seed: int, out_dir: Path, extra: dict | None = None) -> dict:
+        batch: int, seed: int, out_dir: Path, extra: dict | None = None, kept: Kept | None = None) -> dict:
     """next_phase: 0-based phase k+1. `make_rollout(n)` gives the rollout for n envs; `extra`
-    joins the metrics."""
+    joins the metrics; `kept`: batches a killed run finished, read back instead of rolled out."""
     out_dir.mkdir(parents=True, exist_ok=True)
     n = terminals["variant"].shape[0]
     per_batch = max(1, batch // k_rep)  # terminal states per device batch (x k_rep envs)
@@ -49,26 +50,36 @@ def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int
     starts = lambda rows, key: _starts(task)(rows, jp.asarray(next_phase), key)  # noqa: E731
 
     kappa = np.zeros(n, np.int32)
-    nan_resets = 0
+    nan_resets = resumed = 0
     t0 = time.time()
     for i in tqdm(range(0, n, per_batch), desc=f"label-rollouts phase {next_phase}", unit="batch"):
-        idx = np.arange(i, i + per_batch) % n  # the last batch wraps; extra rows are dropped
-        rep = np.repeat(idx, k_rep)
-        rep = np.concatenate([rep, rep[:size - rep.size]])
-        rows = {k: jp.asarray(v[rep]) for k, v in terminals.items()}
-        key = jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i)
-        k_start, k_roll = jax.random.split(key)
-        final = rollout(method, parallel.shard_envs(starts(rows, k_start), size), k_roll).final
-        ok = np.asarray(final.success)[:per_batch * k_rep].reshape(per_batch, k_rep).sum(1)
-        nan_resets += int(np.asarray(final.nan_resets)[:per_batch * k_rep].sum())
         m = min(per_batch, n - i)
-        kappa[i:i + m] = ok[:m]
+        got = kept.get(i) if kept is not None else None
+        resumed += got is not None
+        if got is None:
+            idx = np.arange(i, i + per_batch) % n  # the last batch wraps; extra rows are dropped
+            rep = np.repeat(idx, k_rep)
+            rep = np.concatenate([rep, rep[:size - rep.size]])
+            rows = {k: jp.asarray(v[rep]) for k, v in terminals.items()}
+            key = jax.random.PRNGKey(SEED_OFFSET + 7919 * seed + i)  # batch i's keys: i alone
+            k_start, k_roll = jax.random.split(key)
+            final = rollout(method, parallel.shard_envs(starts(rows, k_start), size), k_roll).final
+            ok = np.asarray(final.success)[:per_batch * k_rep].reshape(per_batch, k_rep).sum(1)
+            got = {"kappa": ok[:m].astype(np.int32),
+                   "nan_resets": np.asarray(np.asarray(final.nan_resets)[:per_batch * k_rep].sum())}
+            if kept is not None:
+                kept.put(i, got)
+        kappa[i:i + m] = got["kappa"]
+        nan_resets += int(got["nan_resets"])
     hist = np.bincount(kappa, minlength=k_rep + 1)
     state_io.save_arrays(out_dir / "labels.npz", {"kappa": kappa, "k_rep": np.asarray(k_rep)})
     metrics = {"boundary": f"{next_phase}->{next_phase + 1}", "states": n, "k_rep": k_rep,
                "mean_label": float(kappa.mean() / k_rep), "kappa_histogram": hist.tolist(),
-               "nan_resets": nan_resets, "wall_time_s": time.time() - t0, **(extra or {})}
+               "nan_resets": nan_resets, "wall_time_s": time.time() - t0, "resumed_batches": resumed,
+               **(extra or {})}
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    if kept is not None:
+        kept.clear()
     return metrics
 
 
@@ -90,7 +101,8 @@ def stage(job) -> dict:
     if bool(f.stochastic_labels):  # K_rep independent draws of pi_{k+1}'s residual policy
         method = method._replace(residual_sample=np.eye(K, dtype=np.float32)[k])  # 0-based phase k
     m = run(task, make, method, terminals, k, int(f.k_rep), int(f.label_batch), int(job.cfg.seed), job.out,
-            extra={"stochastic_labels": bool(f.stochastic_labels)})
+            extra={"stochastic_labels": bool(f.stochastic_labels)},
+            kept=Kept(job.out / "ckpt", job.resume_key))
     how = "sampled" if m["stochastic_labels"] else "mean"
     print(f"label-rollouts {k}->{k + 1} (pi_{k + 1} = base + {reward} residual, {how}): "
           f"{m['states']} states, mean label {m['mean_label']:.3f}, kappa histogram {m['kappa_histogram']}")
