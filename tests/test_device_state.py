@@ -283,3 +283,39 @@ def test_gpu_session_times_each_line_search_setting_before_the_seed_is_complete(
     assert [c.split("task.ls_iterations=")[1].split()[0] for c in calls] == ["8", "4", "3", "4", "3"]
     scratch = [c.split("run_dir=")[1].split()[0] for c in calls[3:]]
     assert scratch == [f"{repo}/.device/scratch_ls4", f"{repo}/.device/scratch_ls3"]
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
+def test_gpu_session_trains_the_constant_residuals_at_more_envs_on_the_same_samples(tmp_path, monkeypatch):
+    """res-envs (issue 17): per PPO_ENVS_LIST count the three constant residuals in a scratch run
+    dir linked to the run's demos and bases, iterations cut and minibatches raised so the
+    samples and the samples per gradient step stay the paper scale's; the curves come home."""
+    repo, home = _driver_repo(tmp_path)
+    _run_dir(home)
+    ds.seed(home, repo / ".device", first=10**9, each=10**9)
+    fake, log = _logging_python3(tmp_path)
+    for n in (1024, 2048):  # what train-residual would write (the fake python3 only logs)
+        for k in (1, 2, 3):
+            out = repo / f".device/scratch_envs{n}/residual/constant/phase_{k}"
+            out.mkdir(parents=True)
+            (out / "metrics.json").write_text(f'{{"n": {n}}}')
+            (out / "curve.csv").write_text("iteration\n")
+    env = dict(os.environ, OUT=str(tmp_path / "out"), DEADLINE="200", PATH=f"{fake}:{os.environ['PATH']}",
+               PPO_ENVS_LIST="1024 2048")
+    r = subprocess.run(["bash", "tools/gpu_session.sh", "res-envs"], cwd=repo, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    calls = log.read_text().splitlines()
+    want = {1024: "ppo.num_envs=1024 residual.iters=38 residual.warmup_iters=5 ppo.minibatches=8",
+            2048: "ppo.num_envs=2048 residual.iters=19 residual.warmup_iters=3 ppo.minibatches=16"}
+    assert len(calls) == 2
+    for c, (n, args) in zip(calls, want.items()):
+        assert c.startswith("train-residual --phase 1,2,3 reward=constant scale=paper") and args in c, c
+        assert f"run_dir={repo}/.device/scratch_envs{n}" in c
+        scratch = repo / f".device/scratch_envs{n}"
+        assert (scratch / "demos").resolve() == (repo / ".device/run/demos").resolve()
+        assert (scratch / "base").resolve() == (repo / ".device/run/base").resolve()
+    with tarfile.open(tmp_path / "out/results.tar.gz") as tar:
+        names = set(tar.getnames())
+    assert {f"res/res_envs{n}/phase_{k}/{f}" for n in (1024, 2048) for k in (1, 2, 3)
+            for f in ("metrics.json", "curve.csv")} <= names

@@ -9,7 +9,7 @@
 # expert demos = the expert success measurement), base, time-base (demos + base in a scratch run dir: train-base's
 # wall time), ablate-scratch (the recipe ablation there), ablate (base-recipe variants), base-rows (the
 # base rows from held-out oracle starts; BASE_ROWS narrows them), res1..res3 (train-residual, reward=constant), res123
-# (the three at once, grouped), bench-ls / expert-ls / solver-time (line-search settings: speed and expert success), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
+# (the three at once, grouped), res-envs (res123 at more envs, fewer iterations), bench-ls / expert-ls / solver-time (line-search settings: speed and expert success), backward, predictor2/fores2/predictor1/fores1 (Algorithm 1 in pieces)
 # (Algorithm 1), ablate-res (INSERT at ABLATE_RES px), eval, eval-all, coupling, determinism (the smoke collection twice, md5s
 # compared). DEMO_ARGS / BASE_ARGS / RES_ARGS / EVAL_ARGS add overrides
 # to those stages (EVAL_ARGS to base-rows too); ALG_ARGS to every Algorithm 1 step and evaluate,
@@ -276,6 +276,21 @@ print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") |
     # res123: the three constant residuals as one grouped program (what `frx reproduce` runs).
     res123) step res123 "${cli[@]}" train-residual --phase 1,2,3 reward=constant scale=$SCALE \
              run_dir="$RUN" ${RES_ARGS:-} ;;
+    # res-envs: issue 17's PPO budget split toward more envs. The three constant residuals in a
+    # scratch run dir of their own (the run's demos and bases linked: its residuals stay as
+    # they are) for each PPO_ENVS_LIST env count (default 2048), the paper scale's samples kept
+    # (75 joint + 10 warm-up iterations x 512 envs x 64 steps) and the samples per gradient step
+    # too (minibatches x N / 512), so only how stale each iteration's data is changes. Compare
+    # the curves with the run's res123 (512 envs); metrics and curves come home in res/res_envsN.
+    res-envs) for n in ${PPO_ENVS_LIST:-2048}; do R="$DEV/scratch_envs$n"; mkdir -p "$R"
+             ln -sfn "$RUN/demos" "$R/demos"; ln -sfn "$RUN/base" "$R/base"
+             step "res-envs$n" bash -c 'set -e; n=$1; R=$2
+               python3 -m frx.cli train-residual --phase 1,2,3 reward=constant scale="$3" run_dir="$R" \
+                 ppo.num_envs="$n" residual.iters=$(( (75 * 512 + n - 1) / n )) \
+                 residual.warmup_iters=$(( (10 * 512 + n - 1) / n )) ppo.minibatches=$(( 4 * n / 512 )) $4
+               for k in 1 2 3; do mkdir -p "$0/res/res_envs$n/phase_$k"
+                 cp "$R/residual/constant/phase_$k/metrics.json" "$R/residual/constant/phase_$k/curve.csv" \
+                   "$0/res/res_envs$n/phase_$k/"; done' "$DEV" "$n" "$R" "$SCALE" "${RES_ARGS:-}" || break; done ;;
     res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE \
              run_dir="$RUN" ${RES_ARGS:-} ;;
     # reproduce: the whole `make reproduce` in one process; a call cut at DEADLINE leaves finished
