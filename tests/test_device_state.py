@@ -309,7 +309,7 @@ def test_gpu_session_trains_the_constant_residuals_at_more_envs_on_the_same_samp
     want = {1024: "ppo.num_envs=1024 residual.iters=38 residual.warmup_iters=5 ppo.minibatches=8",
             2048: "ppo.num_envs=2048 residual.iters=19 residual.warmup_iters=3 ppo.minibatches=16"}
     assert len(calls) == 2
-    for c, (n, args) in zip(calls, want.items()):
+    for c, (n, args) in zip(calls, want.items(), strict=True):
         assert c.startswith("train-residual --phase 1,2,3 reward=constant scale=paper") and args in c, c
         assert f"run_dir={repo}/.device/scratch_envs{n}" in c
         scratch = repo / f".device/scratch_envs{n}"
