@@ -74,6 +74,24 @@ def test_seed_deals_parts_into_carries_that_fit_and_restore_the_run(tmp_path, mo
     assert ds.delta(device, ds.read_list(dev / "home.list")) == []
 
 
+def test_seed_can_leave_the_wheelhouse_to_its_last_carry(tmp_path, monkeypatch):
+    """--upload-first (session 36): the calls before the last only upload (full carries), the
+    last brings the wheelhouse beside the rest, so the call that starts the driver finds the
+    seed complete."""
+    home, dev = tmp_path / "home", tmp_path / "dev"
+    _run_dir(home)
+    monkeypatch.setattr(ds, "PART", 30_000)
+    dirs = ds.seed(home, dev, first=100_000, each=100_000, last=50_000)
+    sizes = [sum(p.stat().st_size for p in d.iterdir()) for d in dirs]
+    assert len(dirs) >= 2 and sizes[-1] <= 50_000 and all(s <= 100_000 for s in sizes)
+    assert sizes[0] > 50_000  # the uploads are the full ones
+    names = [line.split()[0] for line in (dirs[0] / "state.parts").read_text().splitlines()]
+    assert sorted(p.name for d in dirs for p in d.glob("state.tar.gz.part-*")) == sorted(names)
+    device = tmp_path / "device"
+    _unpack(dirs, device)
+    assert ds.inventory(device) == ds.inventory(home)
+
+
 def test_delta_ships_changed_units_whole_and_ignores_left_out_files(tmp_path):
     home, dev = tmp_path / "home", tmp_path / "dev"
     _run_dir(home)

@@ -159,8 +159,10 @@ def record_stand_ins(home: Path) -> list[Path]:
     return out
 
 
-def seed(home: Path, dev: Path, first: int, each: int) -> list[Path]:
-    """Write home's run dir as .device/seed, seed2, ... (old seeds removed) and home.list."""
+def seed(home: Path, dev: Path, first: int, each: int, last: int | None = None) -> list[Path]:
+    """Write home's run dir as .device/seed, seed2, ... (old seeds removed) and home.list:
+    `first` bytes in the first, `each` in the others; with `last`, the last holds at most `last`
+    (the wheelhouse rides with it)."""
     if not (home / "run").is_dir():
         raise SystemExit(f"device_state: error: {home / 'run'} is not a run directory")
     record_stand_ins(home)
@@ -170,7 +172,17 @@ def seed(home: Path, dev: Path, first: int, each: int) -> list[Path]:
     for old in dev.glob("seed*"):
         shutil.rmtree(old)
     dirs = []
-    for i, carry in enumerate(deal(parts, first - len(listing) - 4096, each - len(listing) - 4096)):
+    room = lambda n: n - len(listing) - 4096  # noqa: E731  (state.parts rides in every carry)
+    carries = deal(parts, room(first), room(each))
+    if last is not None:  # the uploads full; what the last cannot hold beside the wheels, one more
+        moved = []
+        while sum(len(d) for _, d in carries[-1]) > room(last):
+            moved.insert(0, carries[-1].pop())
+        if moved:
+            carries.append(moved)
+        if sum(len(d) for _, d in carries[-1]) > room(last):
+            raise ValueError(f"a {PART}-byte part does not fit a {last}-byte last carry")
+    for i, carry in enumerate(carries):
         d = dev / ("seed" if i == 0 else f"seed{i + 1}")
         d.mkdir(parents=True)
         for name, data in carry:
@@ -281,6 +293,10 @@ def main(argv: list[str] | None = None) -> None:
     s.add_argument("--dev", type=Path, default=Path(".device"))
     s.add_argument("--wheelhouse", type=Path, default=Path("wheelhouse"),
                    help="carried beside the first seed: its size comes off the first carry")
+    s.add_argument("--upload-first", action="store_true",
+                   help="the wheelhouse beside the last seed instead: the calls before it only "
+                        "upload (command `true`, seconds), the last runs the driver with a complete "
+                        "seed; no call is spent on run-dir-free steps")
     d = sub.add_parser("delta", help="(device) the units home lacks, one per line")
     d.add_argument("--root", type=Path, required=True, help="folder holding run/")
     d.add_argument("--home-list", type=Path, required=True)
@@ -297,12 +313,16 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     if a.cmd == "seed":
         wheels = sum(p.stat().st_size for p in a.wheelhouse.glob("*")) if a.wheelhouse.is_dir() else 0
-        dirs = seed(a.home, a.dev, CARRY - wheels - (1 << 20), CARRY - (1 << 20))
+        full, light = CARRY - (1 << 20), CARRY - wheels - (1 << 20)
+        dirs = (seed(a.home, a.dev, full, full, last=light) if a.upload_first
+                else seed(a.home, a.dev, light, full))
+        wheel_call = len(dirs) - 1 if a.upload_first else 0
         for i, d in enumerate(dirs):
             size = sum(p.stat().st_size for p in d.iterdir())
-            carry = ["wheelhouse"] if i == 0 else []
+            carry = ["wheelhouse"] if i == wheel_call else []
             carry += [str(d), str(a.dev / INVENTORY)]
-            print(f"call {i + 1}: carry {json.dumps(carry)}  ({size / 1e6:.1f} MB of seed)")
+            what = "the driver" if i == len(dirs) - 1 or not a.upload_first else "`true` (an upload)"
+            print(f"call {i + 1}: carry {json.dumps(carry)}  ({size / 1e6:.1f} MB of seed); run {what}")
     elif a.cmd == "delta":
         home = read_list(a.home_list) if a.home_list.is_file() else {}
         for unit in delta(a.root, home):

@@ -41,7 +41,8 @@ fi
 # machine), and writes .device/home.list, home's inventory (see pack). A seed with parts missing
 # leaves the run dir alone: only the steps that never read it (benches, phase-parity,
 # determinism, time-base) run, the state is not packed (it would replace the good seed at home with a
-# half one), and the call exits 3 after them; the next call brings the rest.
+# half one), and the call exits 3 after them; the next call brings the rest. `seed --upload-first`
+# puts the wheelhouse with the last part instead: the calls before it are uploads (`true`).
 seed_parts() {  # the listed parts in order, from any seed*/ folder, or nothing if one is missing
   local list=$1 name size f out=()
   while read -r name size; do
