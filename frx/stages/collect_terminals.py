@@ -39,10 +39,9 @@ def run(task: WrenchTask, rollout, method, bank: dict, phase: int, keep: int, ba
     images = renderer(task)
     bank = padded_bank(bank)
     states, third, wrist = [], [], []
-    attempts = successes = nan_resets = 0
+    attempts = successes = nan_resets = resumed = 0
     t0 = time.time()
     bar = tqdm(total=keep, desc=f"collect-terminals phase {phase + 1}", unit="state")
-    resumed = 0
     for i in range(max_batches):
         got = kept.get(i) if kept is not None else None
         resumed += got is not None
