@@ -206,7 +206,11 @@ def merge(home: Path, parts_dir: Path, dev: Path | None = None) -> list[str]:
     if missing:
         raise SystemExit(f"device_state: error: parts {missing} missing or short in {parts_dir} "
                          "(the device left them out): home is unchanged")
-    blob = b"".join((parts_dir / n).read_bytes() for n, _ in names)
+    return merge_blob(home, b"".join((parts_dir / n).read_bytes() for n, _ in names), dev)
+
+
+def merge_blob(home: Path, blob: bytes, dev: Path | None = None) -> list[str]:
+    """A whole state (tar.gz bytes) into home, as `merge` does with a complete set of parts."""
     home.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=home) as tmp:
         tmp = Path(tmp)
@@ -275,14 +279,7 @@ def unstash(home: Path, repo: Path, dev: Path | None = None) -> list[str]:
         blob = _git(repo, "cat-file", "blob", f"{ref}:state.tar.gz")
     except subprocess.CalledProcessError:
         raise SystemExit(f"device_state: error: no stash {ref} in {repo}") from None
-    with tempfile.TemporaryDirectory() as tmp:
-        parts = Path(tmp)
-        chunks = split_parts(blob)
-        listing = "".join(f"{name} {len(data)}\n" for name, data in chunks)
-        for name, data in chunks:
-            (parts / name).write_bytes(data)
-        (parts / "state.parts").write_text(listing)
-        return merge(home, parts, dev)
+    return merge_blob(home, blob, dev)
 
 
 def main(argv: list[str] | None = None) -> None:
