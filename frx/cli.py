@@ -183,6 +183,9 @@ def run_cli(args: list[str]) -> int:
         r = app(args, standalone_mode=False)
     except typer.Abort:
         return 130
+    except errors.Stopped as e:  # a SIGTERM honoured after a checkpoint: not a failure to debug
+        typer.echo(f"frx: stopped: {e}", err=True)
+        return e.exit_code
     except (errors.Refused, errors.DeviceSplit, errors.TrainingDiverged, FileNotFoundError,
             errors.CorruptCheckpoint) as e:
         if "--debug" in args:

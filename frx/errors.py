@@ -26,3 +26,10 @@ class DeviceSplit(ValueError):
 class Refused(ValueError):
     """A request refused before any work (a missing, unfinished or damaged input; a phase the
     stage has no meaning for): the message says what to run instead."""
+
+
+class Stopped(RuntimeError):
+    """A stop request (SIGTERM: a time limit's `timeout`, a scheduler taking the machine back)
+    honoured at a safe point, after the stage saved what it had: re-running it resumes there."""
+
+    exit_code = 143  # 128 + SIGTERM, what a shell reports for a process the signal ended

@@ -1,12 +1,16 @@
 """The base-policy recipe (frx.stages.train_base): it fits, it augments only in training, and the
 weights it saves and loads are the EMA ones."""
 
+import os
+import signal
+
 import jax
 import jax.numpy as jp
 import numpy as np
 import pytest
 
 from frx import checkpoints
+from frx.errors import Stopped
 from frx.policies.flow import FlowConfig
 from frx.stages import train_base as tb
 
@@ -181,6 +185,30 @@ def test_a_killed_training_resumes_from_its_checkpoint(tmp_path):
     assert [s for s, _ in metrics[0]["loss_curve"]] == [10, 20, 30, 40]
     # The time the killed call spent up to its checkpoint is carried into the resumed run's.
     assert metrics[0]["resumed_elapsed_s"] == pytest.approx(meta["elapsed_s"])
+    for g in range(2):
+        for a, b in zip(jax.tree.leaves(whole[g]), jax.tree.leaves(resumed[g]), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+def test_sigterm_stops_training_after_the_chunk_with_its_checkpoint_saved(tmp_path):
+    """A SIGTERM (the GPU driver's time limit) during the second chunk, with no periodic
+    checkpoint due before the end: the chunk finishes, its checkpoint is written, the stage
+    stops with Stopped, and the run started again ends with the uninterrupted run's weights."""
+    arrays, table, frames, _ = _synthetic()
+    whole, _, _ = _train(arrays, table, frames)
+    before = signal.getsignal(signal.SIGTERM)
+
+    def term_in_second(c, _):
+        if c == 0:  # after chunk 1: the signal arrives while chunk 2 is under way
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    ckpt = tmp_path / "ckpt"
+    with pytest.raises(Stopped, match="after step 10 of 40"):
+        _train(arrays, table, frames, ckpt=ckpt, ckpt_every=100, on_chunk=term_in_second)
+    assert signal.getsignal(signal.SIGTERM) == before  # the handler lives only inside the loop
+    assert checkpoints.load_meta(ckpt)["chunks_done"] == 1  # none was due: the stop wrote it
+    resumed, metrics, _ = _train(arrays, table, frames, ckpt=ckpt, ckpt_every=100)
+    assert [s for s, _ in metrics[0]["loss_curve"]] == [10, 20, 30, 40]
     for g in range(2):
         for a, b in zip(jax.tree.leaves(whole[g]), jax.tree.leaves(resumed[g]), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)

@@ -9,7 +9,9 @@ test_pipeline_upstream.py, which runs on the other pytest-xdist worker meanwhile
 import contextlib
 import io
 import json
+import os
 import shutil
+import signal
 from pathlib import Path
 
 import jax
@@ -254,6 +256,55 @@ def test_train_residual_interrupted_anywhere_then_resumed_is_bit_identical(run_d
         for (k, x), (_, y) in zip(a, b, strict=True):
             assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k)
     assert not (out / "ckpt.old").exists() and not (out / "ckpt.tmp").exists()
+
+
+def test_sigterm_stops_train_residual_after_the_iteration_with_its_checkpoint_saved(run_dir, tmp_path,
+                                                                                  monkeypatch):
+    """A SIGTERM (tools/gpu_session.sh's time limit) while iteration 2 of 4 runs, with no
+    periodic checkpoint due: the stage finishes that iteration, saves its checkpoint, exits 143
+    and writes no params; the same command resumes at iteration 2 and ends bit for bit as the
+    uninterrupted run. Before, the signal killed it and lost every iteration since the last
+    periodic checkpoint (up to 10 at paper scale, ~50 s of an H200)."""
+    from frx.stages import train_residual
+
+    args = [*RESIDUAL_ARGS[:5], "residual.checkpoint_every=100"]
+    ref = upstream_copy(run_dir, tmp_path / "ref")
+    _frx(*args, f"run_dir={ref}")
+    run = upstream_copy(run_dir, tmp_path / "stopped")
+    out = run / "residual" / "constant" / "phase_2"
+    real = train_residual._programs
+
+    def signalled(*a):
+        env, update, tx = real(*a)
+        calls = []
+
+        def update_signalled(ts, opt, critic_only):
+            calls.append(1)
+            if len(calls) == 2:  # delivered now, honoured once this update has returned
+                os.kill(os.getpid(), signal.SIGTERM)
+            return update(ts, opt, critic_only)
+
+        return env, update_signalled, tx
+
+    before = signal.getsignal(signal.SIGTERM)
+    err = io.StringIO()
+    with monkeypatch.context() as m, contextlib.redirect_stdout(io.StringIO()), \
+            contextlib.redirect_stderr(err):
+        m.setattr(train_residual, "_programs", signalled)
+        rc = run_cli([*args, f"run_dir={run}", "scale=smoke"])
+    assert rc == 143, err.getvalue()
+    assert "stopped by SIGTERM after iteration 2 of 4" in err.getvalue(), err.getvalue()
+    assert signal.getsignal(signal.SIGTERM) == before
+    meta = checkpoints.load_meta(out / "ckpt")
+    assert len(meta["rows"]) == 2 and meta["format"] == train_residual.CKPT_FORMAT
+    assert not (out / "params").exists() and not (out / "manifest.json").exists()
+    _frx(*args, f"run_dir={run}")
+    assert json.loads((out / "metrics.json").read_text())["resumed_at_iteration"] == 2
+    for name in ("ckpt", "params"):
+        a, b = _leaves(ref / "residual" / "constant" / "phase_2" / name), _leaves(out / name)
+        assert [k for k, _ in a] == [k for k, _ in b]
+        for (k, x), (_, y) in zip(a, b, strict=True):
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k)
 
 
 def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameters(run_dir, tmp_path):

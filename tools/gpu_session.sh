@@ -148,7 +148,11 @@ step() {
   if [ "$left" -lt 30 ]; then echo "== $name: not started, $left s left"; return 1; fi
   echo "== $name (limit ${left}s)"
   local t0=$(date +%s)
-  timeout "$left" "$@" 2>&1 | grep -v -i warp | tee "$DEV/res/$name.log" | tail -25
+  # SIGTERM 10 s before the deadline: train-base / train-residual finish the iteration in flight
+  # and save its checkpoint (frx.stopping: ~5 s of PPO iteration + a few of writing at paper
+  # scale); whatever still runs at the deadline (a compile defers the signal) is killed then, so
+  # the pack after it starts no later than it did when SIGTERM came at the deadline.
+  timeout -k 10 $(( left - 10 )) "$@" 2>&1 | grep -v -i warp | tee "$DEV/res/$name.log" | tail -25
   local rc=${PIPESTATUS[0]}
   local dt=$(( $(date +%s) - t0 ))
   printf '%s\t%s\t%s\n' "$name" "$dt" "$rc" >> "$DEV/res/times.tsv"

@@ -34,7 +34,8 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from frx import checkpoints
+from frx import checkpoints, stopping
+from frx.errors import Stopped
 from frx.policies.encoder import VIEWS, BaseEncoder
 from frx.policies.flow import FlowConfig, FlowPolicy, identity_norm
 from frx.sim.wrench_task import EnvState, WrenchTask
@@ -308,17 +309,29 @@ def train_group(flow: FlowConfig, arrays: dict, table: dict, frames: dict, group
         prior = float(meta.get("elapsed_s", 0.0))
         print(f"train-base: resumed from {ckpt} at step {start * chunk} of {steps}", flush=True)
     bar = tqdm(range(start, n_chunks), desc=f"train-base {'+'.join(group.names)}", unit=f"x{chunk} steps")
-    for c in bar:
-        state, loss = run_chunk(state, consts, frames, arrays, tab)
-        lc = np.asarray(loss)  # [chunk, G]
-        losses.append(((c + 1) * chunk, lc.mean(0)))
-        bar.set_postfix(loss=" ".join(f"{v:.3f}" for v in lc[-1]))
-        if ckpt is not None and ((c + 1) % ckpt_every == 0 and c + 1 < n_chunks):
-            checkpoints.save_state(ckpt, state, {"ident": ident, "chunks_done": c + 1,
-                                                 "losses": [(s_, v.tolist()) for s_, v in losses],
-                                                 "elapsed_s": prior + time.time() - clock})
-        if on_chunk is not None:  # after the chunk (and its checkpoint) is done
-            on_chunk(c, time.time() - t0)
+    def save(c: int, state) -> None:
+        checkpoints.save_state(ckpt, state, {"ident": ident, "chunks_done": c + 1,
+                                             "losses": [(s_, v.tolist()) for s_, v in losses],
+                                             "elapsed_s": prior + time.time() - clock})
+
+    with stopping.on_sigterm(enabled=ckpt is not None) as stop:  # without a checkpoint: die
+        for c in bar:
+            state, loss = run_chunk(state, consts, frames, arrays, tab)
+            lc = np.asarray(loss)  # [chunk, G]
+            losses.append(((c + 1) * chunk, lc.mean(0)))
+            bar.set_postfix(loss=" ".join(f"{v:.3f}" for v in lc[-1]))
+            more = c + 1 < n_chunks
+            due = ckpt is not None and more and ((c + 1) % ckpt_every == 0 or stop.requested)
+            if due:
+                save(c, state)
+            if on_chunk is not None:  # after the chunk (and its checkpoint) is done
+                on_chunk(c, time.time() - t0)
+            if stop.requested and more:  # (a signal during on_chunk has no checkpoint yet)
+                if not due:
+                    save(c, state)
+                raise Stopped(f"train-base {'+'.join(group.names)}: stopped by SIGTERM after step "
+                              f"{(c + 1) * chunk} of {steps}, its checkpoint saved; the same command "
+                              "resumes there")
     wall = time.time() - t0
     raw, _, ema, _, _ = state
     saved, metrics = [], []

@@ -6,7 +6,9 @@ beta_k(s') (constant) or beta_k(s') * p_phi(o') (foresight: `use_shaping`). Both
 same program (the predictor sits behind a traced flag), so they compile once.
 
 Every `checkpoint_every` iterations the whole training state (params, optimiser, env batch,
-LSTM carries, RNG) is written atomically to `ckpt/`; re-running the same command resumes from it.
+LSTM carries, RNG; not the frozen context, rebuilt from the inputs) is written atomically to
+`ckpt/`; re-running the same command resumes from it. A SIGTERM (a time limit) stops the run
+after the iteration it arrived in, with that iteration's checkpoint saved (frx.stopping).
 """
 
 from __future__ import annotations
@@ -25,8 +27,8 @@ import numpy as np
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
-from frx import checkpoints, parallel
-from frx.errors import TrainingDiverged
+from frx import checkpoints, parallel, stopping
+from frx.errors import Stopped, TrainingDiverged
 from frx.policies.encoder import wrist_trunk_params
 from frx.rl import ppo
 from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env, stack_contexts
@@ -96,9 +98,10 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     rows = [list(rr) for rr, _, _ in resumed]
     prior_s = max(p for _, _, p in resumed)
     if done:
-        states = [checkpoints.load_state(r.out_dir / "ckpt", _group(g, (ts, opt)))
+        states = [checkpoints.load_state(r.out_dir / "ckpt", _group(g, _without_ctx(ts, opt)))
                   for g, r in enumerate(runs)]
-        ts, opt = stack_contexts(states + states[:1] * (P - G))  # the padding resumes as run 0
+        saved, opt = stack_contexts(states + states[:1] * (P - G))  # the padding resumes as run 0
+        ts = saved._replace(env_state=saved.env_state._replace(ctx=ts.env_state.ctx))
         print(f"train-residual phase {names}: resuming at iteration {done} of {len(schedule)}")
     ts, opt = place(ts, opt, ppo_cfg.num_envs)
     t0 = time.time() - prior_s
@@ -109,50 +112,58 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     split_s = []  # (rollout, learning) seconds of each iteration after this invocation's first
     bar = tqdm(range(done, len(schedule)), desc=f"train-residual phase {names}", unit="it",
                initial=done, total=len(schedule))
-    for k in bar:
-        stage, critic_only = schedule[k]
-        if k == warmup_iters:
-            opt = jax.vmap(tx.init)(ts.params)  # joint training starts with fresh Adam moments
-        new_ts, new_opt, m = update(ts, opt, critic_only)
-        seconds = getattr(update, "seconds", None)  # ppo.SplitUpdate's (a wrapper may hide it)
-        if seconds and k > done:  # this invocation's first iteration includes the compiles
-            split_s.append(seconds)
-        m = {key: np.asarray(v, np.float64) for key, v in m.items()}
-        bad = [runs[g].phase + 1 for g in range(G) if not m["finite"][g]]
-        if bad:
-            kept = []
-            for r in runs:
-                last = checkpoints.load_meta(r.out_dir / "ckpt")
-                kept.append(f"phase {r.phase + 1}: " + (
-                    f"the last good checkpoint (iteration {len(last['rows'])}) is intact in "
-                    f"{r.out_dir / 'ckpt'}" if last else "no checkpoint had been written yet"))
-            for tb in tbs:
-                tb.close()
-            raise TrainingDiverged(
-                f"train-residual phase {', '.join(map(str, bad))}: iteration {k} gave a non-finite loss or "
-                f"parameters; stopped before saving anything from it; {'; '.join(kept)}. "
-                f"Lower ppo.lr or residual.alpha and re-run")
-        ts, opt = new_ts, new_opt
-        for g, r in enumerate(runs):
-            mg = {key: float(v[g]) for key, v in m.items()}
-            nan_total[g] += mg.get("nan_resets", 0.0)
-            # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
-            row = [k, stage, mg["mean_return"], mg["episodes"], mg["v_loss"], mg.get("approx_kl", 0.0),
-                   round(time.time() - t0, 3), int(mg.get("nan_resets", 0))]
-            rows[g].append(row)
-            with (r.out_dir / "curve.csv").open("a") as f:
-                f.write(",".join(map(str, row)) + "\n")
-            for name in ("mean_return", "episodes", "v_loss", "approx_kl", "nan_resets"):
-                if name in mg:
-                    tbs[g].add_scalar(f"{stage}/{name}", mg[name], k)
-        bar.set_postfix(stage=stage, success="/".join(f"{v:.3f}" for v in m["mean_return"][:G]),
-                        nan=int(sum(nan_total)),
-                        **({"rollout_s": f"{seconds[0]:.2f}", "learn_s": f"{seconds[1]:.2f}"}
-                           if seconds else {}))
-        if (k + 1) % checkpoint_every == 0 or k + 1 == len(schedule):
+    with stopping.on_sigterm() as stop:
+        for k in bar:
+            stage, critic_only = schedule[k]
+            if k == warmup_iters:
+                opt = jax.vmap(tx.init)(ts.params)  # joint training starts with fresh Adam moments
+            new_ts, new_opt, m = update(ts, opt, critic_only)
+            seconds = getattr(update, "seconds", None)  # ppo.SplitUpdate's (a wrapper may hide it)
+            if seconds and k > done:  # this invocation's first iteration includes the compiles
+                split_s.append(seconds)
+            m = {key: np.asarray(v, np.float64) for key, v in m.items()}
+            bad = [runs[g].phase + 1 for g in range(G) if not m["finite"][g]]
+            if bad:
+                kept = []
+                for r in runs:
+                    last = checkpoints.load_meta(r.out_dir / "ckpt")
+                    kept.append(f"phase {r.phase + 1}: " + (
+                        f"the last good checkpoint (iteration {len(last['rows'])}) is intact in "
+                        f"{r.out_dir / 'ckpt'}" if last else "no checkpoint had been written yet"))
+                for tb in tbs:
+                    tb.close()
+                raise TrainingDiverged(
+                    f"train-residual phase {', '.join(map(str, bad))}: iteration {k} gave a non-finite "
+                    f"loss or parameters; stopped before saving anything from it; {'; '.join(kept)}. "
+                    f"Lower ppo.lr or residual.alpha and re-run")
+            ts, opt = new_ts, new_opt
             for g, r in enumerate(runs):
-                checkpoints.save_state(r.out_dir / "ckpt", _group(g, (ts, opt)), meta={
-                    "fingerprint": fps[g], "rows": rows[g], "wall_s": time.time() - t0})
+                mg = {key: float(v[g]) for key, v in m.items()}
+                nan_total[g] += mg.get("nan_resets", 0.0)
+                # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
+                row = [k, stage, mg["mean_return"], mg["episodes"], mg["v_loss"], mg.get("approx_kl", 0.0),
+                       round(time.time() - t0, 3), int(mg.get("nan_resets", 0))]
+                rows[g].append(row)
+                with (r.out_dir / "curve.csv").open("a") as f:
+                    f.write(",".join(map(str, row)) + "\n")
+                for name in ("mean_return", "episodes", "v_loss", "approx_kl", "nan_resets"):
+                    if name in mg:
+                        tbs[g].add_scalar(f"{stage}/{name}", mg[name], k)
+            bar.set_postfix(stage=stage, success="/".join(f"{v:.3f}" for v in m["mean_return"][:G]),
+                            nan=int(sum(nan_total)),
+                            **({"rollout_s": f"{seconds[0]:.2f}", "learn_s": f"{seconds[1]:.2f}"}
+                               if seconds else {}))
+            last = k + 1 == len(schedule)
+            if (k + 1) % checkpoint_every == 0 or last or stop.requested:
+                for g, r in enumerate(runs):
+                    checkpoints.save_state(r.out_dir / "ckpt", _group(g, _without_ctx(ts, opt)), meta={
+                        "fingerprint": fps[g], "rows": rows[g], "wall_s": time.time() - t0,
+                        "format": CKPT_FORMAT})
+            if stop.requested and not last:
+                for tb in tbs:
+                    tb.close()
+                raise Stopped(f"train-residual phase {names}: stopped by SIGTERM after iteration {k + 1} "
+                              f"of {len(schedule)}, its checkpoint saved; the same command resumes there")
     for tb in tbs:
         tb.close()
     out = []
@@ -195,6 +206,17 @@ def place(ts, opt, num_envs: int):
     return ts._replace(env_state=ts.env_state._replace(ctx=parallel.replicate(ts.env_state.ctx))), opt
 
 
+# What a checkpoint holds, recorded in its meta: 2 = the training state less the env's frozen
+# context (bases, start bank, predictor: ~19 MB a run at paper scale, rebuilt from the run's
+# inputs on resume); a checkpoint without it (1, with the context) starts the run afresh.
+CKPT_FORMAT = 2
+
+
+def _without_ctx(ts, opt):
+    """(ts, opt) as a checkpoint holds them: the frozen context left out."""
+    return ts._replace(env_state=ts.env_state._replace(ctx=None)), opt
+
+
 def _group(g: int, tree):
     return jax.tree.map(lambda x: x[g], tree)
 
@@ -228,6 +250,9 @@ def _resume(ckpt: Path, fingerprint: str) -> tuple[list, int, float]:
         return [], 0, 0.0
     if meta["fingerprint"] != fingerprint:
         print(f"train-residual: {ckpt} is from a different configuration; starting afresh")
+        return [], 0, 0.0
+    if meta.get("format") != CKPT_FORMAT:
+        print(f"train-residual: {ckpt} was written by an older frx (another layout); starting afresh")
         return [], 0, 0.0
     return [list(r) for r in meta["rows"]], len(meta["rows"]), float(meta["wall_s"])
 
