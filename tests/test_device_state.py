@@ -3,6 +3,7 @@ device call carries or brings back moves in parts, and only what home lacks come
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 import shutil
@@ -250,7 +251,6 @@ def test_gpu_session_gives_each_boundary_its_own_algorithm1_overrides(tmp_path, 
     """ALG_ARGS reaches every Algorithm 1 step and evaluate, ALG_ARGS_1 only boundary 1's
     (predictor1 = its three stages, fores1); each step's .done mark carries the hash of what it
     was given, so boundary 2's mark is the one ALG_ARGS alone always gave."""
-    import hashlib
 
     repo, home = _driver_repo(tmp_path)
     _run_dir(home)
@@ -337,3 +337,20 @@ def test_gpu_session_trains_the_constant_residuals_at_more_envs_on_the_same_samp
         names = set(tar.getnames())
     assert {f"res/res_envs{n}/phase_{k}/{f}" for n in (1024, 2048) for k in (1, 2, 3)
             for f in ("metrics.json", "curve.csv")} <= names
+    # RES_ARGS (another recipe at the same env count) gets its own scratch dir, step and results:
+    # the untagged 2048 run is done, this one is not, and its override reaches train-residual.
+    tag = "-" + hashlib.md5(b"residual.init_log_std=-2.5").hexdigest()[:8]
+    out = repo / f".device/scratch_envs2048{tag}/residual/constant"
+    for k in (1, 2, 3):
+        (out / f"phase_{k}").mkdir(parents=True)
+        (out / f"phase_{k}/metrics.json").write_text("{}")
+        (out / f"phase_{k}/curve.csv").write_text("iteration\n")
+    env.update(PPO_ENVS_LIST="2048", RES_ARGS="residual.init_log_std=-2.5")
+    r = subprocess.run(["bash", "tools/gpu_session.sh", "res-envs"], cwd=repo, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    calls = log.read_text().splitlines()
+    assert len(calls) == 3 and calls[2].endswith("residual.init_log_std=-2.5"), calls
+    assert f"run_dir={repo}/.device/scratch_envs2048{tag}" in calls[2]
+    with tarfile.open(tmp_path / "out/results.tar.gz") as tar:
+        assert f"res/res_envs2048{tag}/phase_1/curve.csv" in tar.getnames()

@@ -287,15 +287,17 @@ print(1 + min(range(3), key=lambda i: s[('grasp','insert','rotate')[i]][0]))") |
     # (75 joint + 10 warm-up iterations x 512 envs x 64 steps) and the samples per gradient step
     # too (minibatches x N / 512), so only how stale each iteration's data is changes. Compare
     # the curves with the run's res123 (512 envs); metrics and curves come home in res/res_envsN.
-    res-envs) for n in ${PPO_ENVS_LIST:-2048}; do R="$DEV/scratch_envs$n"; mkdir -p "$R"
+    # RES_ARGS (e.g. residual.init_log_std=-2.5) tags the scratch dir, the step and its results.
+    res-envs) t=$(tag_of "${RES_ARGS:-}")
+             for n in ${PPO_ENVS_LIST:-2048}; do R="$DEV/scratch_envs$n$t"; mkdir -p "$R"
              ln -sfn "$RUN/demos" "$R/demos"; ln -sfn "$RUN/base" "$R/base"
-             step "res-envs$n" bash -c 'set -e; n=$1; R=$2
+             step "res-envs$n$t" bash -c 'set -e; n=$1; R=$2
                python3 -m frx.cli train-residual --phase 1,2,3 reward=constant scale="$3" run_dir="$R" \
                  ppo.num_envs="$n" residual.iters=$(( (75 * 512 + n - 1) / n )) \
                  residual.warmup_iters=$(( (10 * 512 + n - 1) / n )) ppo.minibatches=$(( 4 * n / 512 )) $4
-               for k in 1 2 3; do mkdir -p "$0/res/res_envs$n/phase_$k"
+               for k in 1 2 3; do mkdir -p "$0/res/res_envs$n$5/phase_$k"
                  cp "$R/residual/constant/phase_$k/metrics.json" "$R/residual/constant/phase_$k/curve.csv" \
-                   "$0/res/res_envs$n/phase_$k/"; done' "$DEV" "$n" "$R" "$SCALE" "${RES_ARGS:-}" || break; done ;;
+                   "$0/res/res_envs$n$5/phase_$k/"; done' "$DEV" "$n" "$R" "$SCALE" "${RES_ARGS:-}" "$t" || break; done ;;
     res1|res2|res3) step "$s" "${cli[@]}" train-residual --phase "${s#res}" reward=constant scale=$SCALE \
              run_dir="$RUN" ${RES_ARGS:-} ;;
     # reproduce: the whole `make reproduce` in one process; a call cut at DEADLINE leaves finished
