@@ -65,12 +65,13 @@ def test_report_names_each_stages_card_and_how_the_predictor_data_was_made(tmp_p
     boundary's Algorithm 2 settings (terminal noise, labels from the residual's mean or samples)
     with the label counts they gave."""
     run = tmp_path / "run"
-    for d, secs, dev in (("demos", 100.0, "NVIDIA H100 80GB HBM3"), ("eval", 50.0, "NVIDIA H200"),
-                         ("terminals/phase_1", 40.0, "NVIDIA H200")):
+    for d, secs, dev, code in (("demos", 100.0, "NVIDIA H100 80GB HBM3", "c6991d4"),
+                               ("eval", 50.0, "NVIDIA H200", "da4f244"),
+                               ("terminals/phase_1", 40.0, "NVIDIA H200", "da4f244")):
         (run / d).mkdir(parents=True)
         manifest.write(run / d, d, {}, [], None, secs)
         m = json.loads((run / d / manifest.NAME).read_text())
-        (run / d / manifest.NAME).write_text(json.dumps({**m, "device": dev}))
+        (run / d / manifest.NAME).write_text(json.dumps({**m, "device": dev, "code": code}))
     terminals = {"kept": 2560, "attempts": 3456, "base_success_rate": 0.741, "from_expert": 0,
                  "terminal_noise": 0.223}
     labels = {"k_rep": 5, "mean_label": 0.642, "kappa_histogram": [10, 9, 10, 13, 30, 24],
@@ -89,6 +90,9 @@ def test_report_names_each_stages_card_and_how_the_predictor_data_was_made(tmp_p
     md = (tmp_path / "out" / "report.md").read_text()
     assert "| demos | 100.0 | NVIDIA H100 80GB HBM3 |" in md and "| eval | 50.0 | NVIDIA H200 |" in md
     assert "NVIDIA H200 (2 stages), NVIDIA H100 80GB HBM3 (1 stages)" in md
+    # made over two sessions: both commits named, with what each made
+    assert s["commit"] == "da4f244" and s["commits"] == {"da4f244": 2, "c6991d4": 1}
+    assert "commits: da4f244 (2 artifacts), c6991d4 (1 artifacts)" in md
     assert "| grasp_insert | 2560 / 3456 | 74.1 % | 0.223 | 0 | 5 | samples | 0.642 |" in md
     assert "| insert_rotate | - / - | - | - | - | 5 | mean | 0.853 |" in md
     # `frx reproduce`'s log, when there is one, names the card of every invocation of a stage
@@ -99,3 +103,33 @@ def test_report_names_each_stages_card_and_how_the_predictor_data_was_made(tmp_p
     assert s["wall_time_s"] == {"collect-demos": 100.0, "evaluate": 50.0, "total": 156.0}
     assert s["stage_device"] == {"collect-demos": "NVIDIA H100 80GB HBM3 + NVIDIA H200",
                                  "evaluate": "NVIDIA H200"}
+
+
+def test_the_paper_claims_are_checked_against_the_runs_numbers():
+    """Each claim holds, fails or is not measured from the numbers alone: a gap of 16 points
+    with stds summing to 2 holds, 12 does not; a gap inside the spread does not either; the
+    terminal-score order and the 30-minute bar read their own fields."""
+    g = lambda m, s=0.01: [m, s]  # noqa: E731
+    succ = {"base_chained": {"grasp": g(0.9), "insert": g(0.25), "rotate": g(0.9)},
+            "residual": {"grasp": g(1.0), "insert": g(0.88), "rotate": g(0.96), "full": g(0.40)},
+            "foresight": {"grasp": g(1.0), "insert": g(0.92), "rotate": g(0.96), "full": g(0.56)}}
+    s = {"success": succ, "predictor": {"grasp_insert": {"accuracy": 0.84, "majority": 0.75}},
+         "terminal_score": {"foresight": {"grasp": 0.8}, "base": {"grasp": 0.7}, "residual": {"grasp": 0.75}},
+         "wall_time_s": {"total": 2000.0}}
+    holds = {c["claim"].split(":")[0].split(" (")[0]: c["holds"] for c in report.claims(s)}
+    assert holds == {"full task": True, "sub-tasks from oracle starts": True,
+                     "residual RL >= base + 20 points on the base's weakest phase": True,
+                     "predictor grasp_insert above its majority baseline": True,
+                     "predictor insert_rotate above its majority baseline": None,
+                     "mean predictor score on GRASP terminal states": False,  # base 0.7 < residual 0.75
+                     "empty run dir to report in <= 30 min on one GPU": False}
+    first = lambda s: report.claims(s)[0]  # noqa: E731
+    assert "+16.0 points (stds 2.0)" in first(s)["measured"]
+    succ["foresight"]["full"] = g(0.52)
+    assert first(s)["holds"] is False  # +12: under the bar
+    succ["foresight"]["full"], succ["residual"]["full"] = g(0.56, 0.1), g(0.40, 0.1)
+    assert first(s)["holds"] is False  # +16 but inside the two stds (20 points)
+    del succ["foresight"]["full"]
+    assert first(s)["holds"] is None and report.claims(s)[-1]["holds"] is None
+    succ["foresight"]["insert"] = g(0.80)
+    assert report.claims(s)[1]["holds"] is False  # insert -8 points with foresight

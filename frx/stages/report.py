@@ -136,7 +136,10 @@ def summarize(run_dir: Path, scale: str) -> dict:
             predictor[name] = {x: m["test"][x] for x in ("accuracy", "majority", "brier", "ece", "n_test")}
     scores = {SCORE_METHODS[m]: v for m, v in ev.get("terminal_score", {}).items() if m in SCORE_METHODS}
     device, commit = (pick("device") or [("unknown",)])[0][0], (pick("code") or [("unknown",)])[0][0]
-    return {"device": device, "commit": commit,
+    # A run made over several sessions is made by several commits (stages left up to date by a
+    # later one keep the code they were made with): how many artifacts each made, most first.
+    commits = dict(Counter(v.get("code", "unknown") for v in manifests.values()).most_common())
+    return {"device": device, "commit": commit, "commits": commits,
             "scale": scale, "wall_time_s": walls, "episodes_per_seed": ev.get("episodes_per_seed"),
             "seeds": ev.get("seeds"), "success": success, "predictor": predictor, "terminal_score": scores,
             "stage_device": stage_devices(run_dir, manifests, walls),
@@ -157,12 +160,15 @@ def _curves_png(run_dir: Path, path: Path) -> bool:
             if f.exists():
                 rows = list(csv.DictReader(f.open()))
                 ax.plot([int(r["iteration"]) for r in rows], [float(r["success_rate"]) for r in rows], style,
-                        label=f"reward={reward}")
+                        label="reward=constant (= success)" if reward == "constant"
+                        else "reward=foresight (success x p_phi)")
                 drew = True
         ax.set(title=f"phase {k}", xlabel="PPO iteration")
         if ax.lines:
             ax.legend(fontsize=8)
-    axes[0].set_ylabel("rollout success (reward)")
+    # curve.csv's success_rate is the mean episode return: the success rate under the constant
+    # reward, success x the next boundary's predictor score under foresight (always lower).
+    axes[0].set_ylabel("mean episode reward")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -197,6 +203,67 @@ def _devices_line(s: dict) -> str:
     return ", ".join(f"{d} ({n} stages)" for d, n in cards.most_common()) + " (each stage's below)"
 
 
+def _commits_line(s: dict) -> str:
+    commits = s.get("commits") or {s["commit"]: 1}
+    if len(commits) <= 1:
+        return f"commit: {s['commit']}"
+    return "commits: " + ", ".join(f"{c} ({n} artifacts)" for c, n in commits.items())
+
+
+def claims(s: dict) -> list[dict]:
+    """The paper's claims (Sec. VI, Tables I-III) checked against this run's numbers, one line
+    each: what is claimed, what was measured, whether it holds (None: not measured yet). The
+    bars are the ones issue 20 set for a reproduction: the full-task gain of foresight over the
+    constant reward at least 15 points and larger than the two seeds' stds together; sub-task
+    rates from oracle starts within 5 points with and without foresight; residual RL at least
+    20 points above the base on the base's weakest phase; both predictors above their majority
+    baseline; GRASP terminal scores ordered foresight > base > constant; from an empty run dir to
+    the report in 30 minutes."""
+    su, out = s["success"], []
+
+    def row(claim: str, measured: str, holds) -> None:
+        out.append({"claim": claim, "measured": measured, "holds": holds})
+
+    f, r = su.get("foresight", {}).get("full"), su.get("residual", {}).get("full")
+    if f and r:
+        gap, spread = 100 * (f[0] - r[0]), 100 * (f[1] + r[1])
+        row("full task: foresight >= constant-reward residual + 15 points, gap > sum of stds",
+            f"{100 * f[0]:.1f} vs {100 * r[0]:.1f}: {gap:+.1f} points (stds {spread:.1f})",
+            gap >= 15 and gap > spread)
+    else:
+        row("full task: foresight >= constant-reward residual + 15 points, gap > sum of stds", "-", None)
+    phases = ("grasp", "insert", "rotate")
+    fs, rs = su.get("foresight", {}), su.get("residual", {})
+    if all(g in fs and g in rs for g in phases):
+        diffs = {g: 100 * (fs[g][0] - rs[g][0]) for g in phases}
+        row("sub-tasks from oracle starts: foresight within 5 points of constant on every phase",
+            ", ".join(f"{g} {d:+.1f}" for g, d in diffs.items()), max(map(abs, diffs.values())) <= 5)
+    else:
+        row("sub-tasks from oracle starts: foresight within 5 points of constant on every phase", "-", None)
+    base = su.get("base_chained", {})
+    if all(g in base and g in rs for g in phases):
+        weak = min(phases, key=lambda g: base[g][0])
+        gain = 100 * (rs[weak][0] - base[weak][0])
+        row("residual RL >= base + 20 points on the base's weakest phase",
+            f"{weak}: {100 * base[weak][0]:.1f} -> {100 * rs[weak][0]:.1f} ({gain:+.1f})", gain >= 20)
+    else:
+        row("residual RL >= base + 20 points on the base's weakest phase", "-", None)
+    for name in BOUNDARIES.values():
+        q = s["predictor"].get(name)
+        row(f"predictor {name} above its majority baseline (held out)",
+            f"{q['accuracy']:.3f} vs {q['majority']:.3f}" if q else "-",
+            q["accuracy"] > q["majority"] if q else None)
+    ts = {m: s["terminal_score"].get(m, {}).get("grasp") for m in ("foresight", "base", "residual")}
+    row("mean predictor score on GRASP terminal states: foresight > base > constant",
+        ", ".join(f"{m} {'-' if v is None else f'{v:.3f}'}" for m, v in ts.items()),
+        None if None in ts.values() else ts["foresight"] > ts["base"] > ts["residual"])
+    total = s["wall_time_s"].get("total")
+    done = bool(f and r)
+    row("empty run dir to report in <= 30 min on one GPU (killed and resumed calls included)",
+        "-" if total is None else f"{total / 60:.1f} min", (total <= 1800) if (total and done) else None)
+    return out
+
+
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x[0]:.1f} ± {100 * x[1]:.1f}"
 
@@ -204,10 +271,11 @@ def _pct(x) -> str:
 def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     s = summarize(run_dir, scale)
+    s["claims"] = claims(s)
     (out_dir / "summary.json").write_text(json.dumps(s, indent=2))
     cols = list(GRANULARITIES)
     lines = [f"# frx report: {run_dir}", "",
-             f"Device: {_devices_line(s)}; commit: {s['commit']}; scale: {s['scale']}; "
+             f"Device: {_devices_line(s)}; {_commits_line(s)}; scale: {s['scale']}; "
              f"{s['episodes_per_seed']} episodes x {s['seeds']} seeds. Ours first, the paper's "
              "(Isaac Gym, pi0) in brackets.", "",
              "## Success rates (%) (paper Table II)", "",
@@ -217,6 +285,9 @@ def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
         cells = [f"{_pct(ours.get(c))} [{_pct(paper.get(c))}]" if (c in ours or c in paper) else "-"
                  for c in cols]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    mark = {True: "holds", False: "does not hold", None: "not measured"}
+    lines += ["", "## The paper's claims, as measured here", "", "| claim | measured | |", "|---|---|---|"]
+    lines += [f"| {c['claim']} | {c['measured']} | {mark[c['holds']]} |" for c in s["claims"]]
     lines += ["", "## Foresight predictors, held-out (paper Table I)", "",
               "| boundary | accuracy | majority baseline | Brier | ECE | n_test |",
               "|---|---|---|---|---|---|"]
