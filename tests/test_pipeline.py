@@ -412,6 +412,45 @@ def test_evaluate(run_dir, tmp_path):
     assert all(set(v) == {"grasp"} for v in again["terminal_score"].values())
 
 
+def test_evaluate_keeps_each_rate_while_the_residuals_of_its_phases_are_unchanged(run_dir, tmp_path,
+                                                                                  monkeypatch):
+    """A rate is keyed by the bases and the residuals of the phases it spans: with the phase-1
+    foresight residual gone, the foresight rows from INSERT and ROTATE starts are the kept ones
+    (no rollout at all); with another phase-1 residual in its place, only the GRASP-first
+    rollout runs again. (Session 37: a resumed `frx reproduce` measured the INSERT- and
+    ROTATE-first foresight rows before phase 1's residual existed and threw them away after.)"""
+    from frx.stages import evaluate as ev
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    m0 = json.loads((copy / "eval" / "metrics.json").read_text())["success"]
+    firsts = []
+    real = ev.make_rollout
+
+    def counting(*a, **k):
+        roll = real(*a, **k)
+
+        def counted(method, start, key):
+            firsts.append(int(np.asarray(start.phase)[0]))
+            return roll(method, start, key)
+        return counted
+
+    monkeypatch.setattr(ev, "make_rollout", counting)
+    fore1 = copy / "residual" / "foresight" / "phase_1" / "params"
+    shutil.move(fore1, tmp_path / "fore1_params")
+    _frx("evaluate", f"run_dir={copy}")
+    m1 = json.loads((copy / "eval" / "metrics.json").read_text())["success"]
+    assert firsts == [] and set(m1["foresight"]) == {"insert", "rotate", "insert_rotate"}
+    assert m1["foresight"] == {g: m0["foresight"][g] for g in m1["foresight"]}
+    shutil.copytree(copy / "residual" / "constant" / "phase_1" / "params", fore1)  # another phase-1 residual
+    _frx("evaluate", f"run_dir={copy}")
+    m2 = json.loads((copy / "eval" / "metrics.json").read_text())["success"]
+    assert firsts == [0]  # one rollout, from GRASP starts: full, grasp_insert and grasp again
+    assert {g: m2["foresight"][g] for g in ("insert", "rotate", "insert_rotate")} == \
+        {g: m0["foresight"][g] for g in ("insert", "rotate", "insert_rotate")}
+    assert set(m2["foresight"]) == set(m0["foresight"])
+
+
 def test_report(run_dir):
     _frx("report", f"run_dir={run_dir}")
     s = json.loads((run_dir / "report" / "summary.json").read_text())

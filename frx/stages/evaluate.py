@@ -352,16 +352,18 @@ def stage(job) -> dict:
         return [g for g in all_g if span(g) <= phases]
 
     base_in = [job.path(p) for p in BASES]
-    # name -> (Method, granularities, the artifacts its results depend on)
-    methods = {"base_e2e": (m.end_to_end(bases, task, net), [g for g in all_g if g == "full"], base_in),
-               "base_chained": (m.chained(bases, None, task, net), all_g, base_in)}
+    # name -> (Method, granularities, {phase: the residual params it runs there}). A granularity's
+    # rates depend on the bases and on the residuals of the phases it spans alone (each phase's
+    # residual acts only in its phase), so that is what each rate is keyed by (below).
+    methods = {"base_e2e": (m.end_to_end(bases, task, net), [g for g in all_g if g == "full"], {}),
+               "base_chained": (m.chained(bases, None, task, net), all_g, {})}
     const = {k for k in (1, 2, 3) if params("constant", k).exists()}
     if const:
         zero = m.zero_residual(task, net)
         res = tuple(m.load_residual(task, net, run_dir, "constant", k) if k in const else zero
                     for k in (1, 2, 3))
         methods["residual"] = (m.chained(bases, res, task, net), covering(const),
-                               base_in + [params("constant", k) for k in sorted(const)])
+                               {k: params("constant", k) for k in sorted(const)})
         # ROTATE has no next phase: the foresight method's phase 3 is the constant-reward residual.
         fore = {k for k in (1, 2) if params("foresight", k).exists()}
         if fore:
@@ -369,8 +371,8 @@ def stage(job) -> dict:
                        for k in (1, 2)) + (res[2],)
             have_f = fore | ({3} & const)
             methods["foresight"] = (m.chained(bases, fs, task, net), covering(have_f),
-                                    base_in + [params("foresight", k) for k in sorted(fore)]
-                                    + [params("constant", 3)] * (3 in const))
+                                    {**{k: params("foresight", k) for k in sorted(fore)},
+                                     **({3: params("constant", 3)} if 3 in const else {})})
     if const != {1, 2, 3}:
         print(f"evaluate: no constant-reward residual for phase(s) {sorted({1, 2, 3} - const)} "
               "yet (train-residual --phase k); the residual methods skip the granularities "
@@ -385,16 +387,22 @@ def stage(job) -> dict:
             scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
     predictors = sorted(run_dir.glob("predictor/phase_*/params"))
     # Each (method, granularity) success rate is kept as soon as it is measured, keyed by the
-    # config and the artifacts that method depends on, so a re-run after a pre-emption (or after
-    # more residuals were trained) measures only what is new. The rates never depend on a
+    # config and the artifacts that granularity's rollout depends on (the bases, the residuals of
+    # the phases it spans), so a re-run after a pre-emption (or after more residuals were
+    # trained) measures only what is new. The rates never depend on a
     # predictor: the GRASP and INSERT terminal states are kept beside them and scored again by
     # whatever predictors exist, so `make reproduce`'s second evaluate rolls out only the new
     # (foresight) rows.
     conf = select(cfg, ["task", "camera", "eval.episodes", "eval.seeds", "residual.alpha", "gripper",
                         "sampling"])
     conf["oracle_banks"] = eval_bank_prefix(run_dir)  # held-out (eval_*) or training (start_*)
-    prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors,
-                                                   *(q for _, _, ins in methods.values() for q in ins)}}
+    used = {q for _, _, ins in methods.values() for q in ins.values()}
+    prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors, *used}}
+
+    def rate_key(phase_params: dict, g: str) -> str:  # the config and what granularity g runs
+        first, last = GRANULARITIES[g]
+        ins = base_in + [phase_params[k] for k in range(first + 1, last + 2) if k in phase_params]
+        return manifest.config_hash({"config": conf, "inputs": [prints[p] for p in ins], "v": 3})
     partial, term_dir = job.out / "partial.json", job.out / "terminals"
     try:  # --force measures everything again
         kept = json.loads(partial.read_text()) if partial.exists() and not job.force else {}
@@ -406,18 +414,25 @@ def stage(job) -> dict:
     prior = float(prior) if isinstance(prior, (int, float)) else 0.0
     results, scores = {}, {}
     bar = tqdm(total=sum(len(g) for _, g, _ in methods.values()), desc="evaluate", unit="granularity")
-    for name, (method, grans, inputs) in methods.items():
+    for name, (method, grans, phase_params) in methods.items():
         scored = name != "base_e2e"
-        key = manifest.config_hash({"config": conf, "inputs": [prints[p] for p in inputs], "v": 2})
-        entry = kept.get(name) if isinstance(kept.get(name), dict) and kept[name].get("key") == key \
-            else {"key": key, "results": {}}
+        keys = {g: rate_key(phase_params, g) for g in grans}
+        entry = kept.get(name) if isinstance(kept.get(name), dict) and "keys" in kept[name] \
+            else {"keys": {}, "results": {}}
+        # A rate is kept while its own key holds (adding the phase-1 foresight residual leaves
+        # the INSERT- and ROTATE-first rows measured with the phase-2 one as they were); rates of
+        # granularities not asked for now stay, to be checked when they are.
+        old_keys = entry["keys"]
+        entry["results"] = {g: r for g, r in entry["results"].items()
+                            if g in old_keys and (g not in keys or old_keys[g] == keys[g])}
+        entry["keys"] = {g: old_keys[g] for g in entry["results"]}
         kept[name] = entry
-        term = lambda g, name=name, key=key: term_dir / f"{name}_{g}_{key[:12]}.npz"  # noqa: E731
+        term = lambda g, name=name, keys=keys: term_dir / f"{name}_{g}_{keys[g][:12]}.npz"  # noqa: E731
 
-        def on_result(g, res, terminal, name=name, entry=entry, scored=scored, term=term):
+        def on_result(g, res, terminal, name=name, entry=entry, scored=scored, term=term, keys=keys):
             if scored and g in SCORED_GRANULARITIES:  # before the rate: a kept rate has its states
                 state_io.save_arrays(term(g), terminal)
-            entry["results"][g] = res
+            entry["results"][g], entry["keys"][g] = res, keys[g]
             partial.parent.mkdir(parents=True, exist_ok=True)
             manifest.write_text_atomic(partial, json.dumps({**kept, ELAPSED: prior + time.time() - t_start}))
             bar.set_postfix_str(f"{name}/{g} {100 * res[0]:.1f}%")
