@@ -7,6 +7,7 @@ need only the demos and bases (ablate-base, the train-base SIGKILL) are in
 test_pipeline_upstream.py, which runs on the other pytest-xdist worker meanwhile."""
 
 import contextlib
+import csv
 import io
 import json
 import os
@@ -90,6 +91,9 @@ def test_train_residual(run_dir, tmp_path):
         assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
         assert (out / "params").is_dir() and (out / "manifest.json").exists()
         assert json.loads((out / "metrics.json").read_text())["trained_with_phases"] == [1, 2, 3]
+        # Under the constant reward an episode's return is its success: the two columns agree.
+        for r in csv.DictReader((out / "curve.csv").open()):
+            assert float(r["success_rate"]) == pytest.approx(float(r["mean_return"]), abs=1e-6), r
     first = {k: _params(run_dir, k) for k in (1, 2, 3)}
     # --force trains again from iteration 0 (not a resume of the finished ckpts), in the same
     # compiled program, here with the phases in another order (a phase trained alone, as
@@ -320,8 +324,8 @@ def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameter
     m = json.loads((out / "metrics.json").read_text())
     assert m["nan_resets"] > 0 and m["iterations"] == 2, m
     curve = (out / "curve.csv").read_text().splitlines()
-    assert curve[0].endswith("nan_resets") and len(curve) == 1 + 3
-    assert sum(int(r.split(",")[-1]) for r in curve[1:]) == m["nan_resets"]
+    assert curve[0].endswith("nan_resets,mean_return") and len(curve) == 1 + 3
+    assert sum(int(r.split(",")[7]) for r in curve[1:]) == m["nan_resets"]
     for k, x in _leaves(out / "params"):
         assert np.isfinite(np.asarray(x)).all(), k
 
@@ -369,6 +373,11 @@ def test_backward(run_dir):
         assert labels["k_rep"] == 2
         rows = (run_dir / "residual" / "foresight" / f"phase_{k}" / "curve.csv").read_text().splitlines()
         assert len(rows) == 1 + 2 and (run_dir / "residual" / "foresight" / f"phase_{k}" / "params").is_dir()
+        # Under foresight the return is success x p_phi (p < 1): the success rate is counted apart.
+        curve = list(csv.DictReader(rows))
+        assert all(float(r["success_rate"]) >= float(r["mean_return"]) - 1e-6 for r in curve), curve
+        if any(float(r["success_rate"]) > 0 for r in curve):
+            assert any(float(r["success_rate"]) > float(r["mean_return"]) + 1e-6 for r in curve), curve
     # The upstream stages were done by the tests above: backward found them up to date.
     assert r.stdout.count("skipped") >= 3, r.stdout
     # Re-running after completion does no work: every one of its 11 stages skips itself.

@@ -232,8 +232,11 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         obs, base_action, chunk = observe(s.ctx, es, chunk, k_b)
         # Envs the simulator reset after a NaN or a runaway this step (counted, never trained on
         # as successes: a recovered env is done with beta = 0).
+        # And the episodes that succeeded: under foresight the return is beta x p_phi, so the
+        # success rate is not the mean return there.
         counts = {"nan_resets": (nxt.nan_resets - s.task.nan_resets
-                                 + jp.where(done, es.nan_resets, 0)).astype(jp.float32)}
+                                 + jp.where(done, es.nan_resets, 0)).astype(jp.float32),
+                  "successes": (nxt.success & ~s.task.done).astype(jp.float32)}
         return ResidualEnvState(es, chunk, base_action, s.ctx), obs, beta, done, counts
 
     return Env(reset, step)

@@ -159,16 +159,16 @@ def _curves_png(run_dir: Path, path: Path) -> bool:
             f = run_dir / "residual" / reward / f"phase_{k}" / "curve.csv"
             if f.exists():
                 rows = list(csv.DictReader(f.open()))
+                counted = reward == "constant" or (rows and "mean_return" in rows[0])
                 ax.plot([int(r["iteration"]) for r in rows], [float(r["success_rate"]) for r in rows], style,
-                        label="reward=constant (= success)" if reward == "constant"
-                        else "reward=foresight (success x p_phi)")
+                        label=f"reward={reward}" if counted else "reward=foresight (success x p_phi)")
                 drew = True
         ax.set(title=f"phase {k}", xlabel="PPO iteration")
         if ax.lines:
             ax.legend(fontsize=8)
-    # curve.csv's success_rate is the mean episode return: the success rate under the constant
-    # reward, success x the next boundary's predictor score under foresight (always lower).
-    axes[0].set_ylabel("mean episode reward")
+    # A curve.csv without a mean_return column (made before it existed) holds the mean return as
+    # success_rate: the success rate under the constant reward, success x p_phi under foresight.
+    axes[0].set_ylabel("rollout success rate")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

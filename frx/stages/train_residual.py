@@ -141,15 +141,18 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                 mg = {key: float(v[g]) for key, v in m.items()}
                 nan_total[g] += mg.get("nan_resets", 0.0)
                 # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
-                row = [k, stage, mg["mean_return"], mg["episodes"], mg["v_loss"], mg.get("approx_kl", 0.0),
-                       round(time.time() - t0, 3), int(mg.get("nan_resets", 0))]
+                # Success rate: the finished episodes that succeeded (under the constant reward
+                # the mean return is the same number; under foresight it is success x p_phi).
+                rate = mg["successes"] / max(mg["episodes"], 1.0) if "successes" in mg else mg["mean_return"]
+                row = [k, stage, rate, mg["episodes"], mg["v_loss"], mg.get("approx_kl", 0.0),
+                       round(time.time() - t0, 3), int(mg.get("nan_resets", 0)), mg["mean_return"]]
                 rows[g].append(row)
                 with (r.out_dir / "curve.csv").open("a") as f:
                     f.write(",".join(map(str, row)) + "\n")
-                for name in ("mean_return", "episodes", "v_loss", "approx_kl", "nan_resets"):
+                for name in ("mean_return", "successes", "episodes", "v_loss", "approx_kl", "nan_resets"):
                     if name in mg:
                         tbs[g].add_scalar(f"{stage}/{name}", mg[name], k)
-            bar.set_postfix(stage=stage, success="/".join(f"{v:.3f}" for v in m["mean_return"][:G]),
+            bar.set_postfix(stage=stage, success="/".join(f"{r[-1][2]:.3f}" for r in rows[:G]),
                             nan=int(sum(nan_total)),
                             **({"rollout_s": f"{seconds[0]:.2f}", "learn_s": f"{seconds[1]:.2f}"}
                                if seconds else {}))
@@ -174,6 +177,8 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                    "ppo": dataclasses.asdict(ppo_cfg), "alpha": alpha,
                    "samples": (warmup_iters + iters) * ppo_cfg.num_envs * ppo_cfg.rollout_len,
                    "final_success": float(np.mean([x[2] for x in joint[-5:]])) if joint else None,
+                   "final_return": float(np.mean([x[8] for x in joint[-5:] if len(x) > 8]))
+                   if any(len(x) > 8 for x in joint[-5:]) else None,
                    "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None,
                    "nan_resets": int(nan_total[g]), "trained_with_phases": [x.phase + 1 for x in runs],
                    # medians over this invocation's iterations after its first (all G runs' time)
@@ -241,7 +246,7 @@ def _programs(task: WrenchTask, policy, net, ppo_cfg: ppo.PPOConfig, alpha: floa
     return env, update, tx
 
 
-_CSV_HEADER = "iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s,nan_resets\n"
+_CSV_HEADER = "iteration,stage,success_rate,episodes,v_loss,approx_kl,wall_s,nan_resets,mean_return\n"
 
 def _resume(ckpt: Path, fingerprint: str) -> tuple[list, int, float]:
     """(rows so far, iterations done, wall seconds spent) from a checkpoint of the same run."""
