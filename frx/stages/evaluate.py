@@ -195,6 +195,12 @@ def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int,
     return st.replace(final_phase=jp.full((episodes * seeds,), last, jp.int32))
 
 
+def phases_of(granularity: str) -> range:
+    """The phases (1-based) a granularity's rollout runs through."""
+    first, last = GRANULARITIES[granularity]
+    return range(first + 1, last + 2)
+
+
 def rollout_plan(granularities: list[str]) -> dict[int, int]:
     """first phase -> the last phase one rollout from its oracle starts must run to.
 
@@ -348,8 +354,7 @@ def stage(job) -> dict:
     params = lambda reward, k: m.residual_dir(run_dir, reward, k) / "params"  # noqa: E731
 
     def covering(phases: set[int]) -> list[str]:  # the granularities whose phases all have a policy
-        span = lambda g: set(range(GRANULARITIES[g][0] + 1, GRANULARITIES[g][1] + 2))  # noqa: E731
-        return [g for g in all_g if span(g) <= phases]
+        return [g for g in all_g if set(phases_of(g)) <= phases]
 
     base_in = [job.path(p) for p in BASES]
     # name -> (Method, granularities, {phase: the residual params it runs there}). A granularity's
@@ -385,7 +390,6 @@ def stage(job) -> dict:
             like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
             pp, f = fit_predictor.load(run_dir, k, like), jax.jit(fit_predictor.shaping(net_p))
             scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
-    predictors = sorted(run_dir.glob("predictor/phase_*/params"))
     # Each (method, granularity) success rate is kept as soon as it is measured, keyed by the
     # config and the artifacts that granularity's rollout depends on (the bases, the residuals of
     # the phases it spans), so a re-run after a pre-emption (or after more residuals were
@@ -397,11 +401,10 @@ def stage(job) -> dict:
                         "sampling"])
     conf["oracle_banks"] = eval_bank_prefix(run_dir)  # held-out (eval_*) or training (start_*)
     used = {q for _, _, ins in methods.values() for q in ins.values()}
-    prints = {p: manifest.fingerprint(p) for p in {*base_in, *predictors, *used}}
+    prints = {p: manifest.fingerprint(p) for p in {*base_in, *used}}
 
     def rate_key(phase_params: dict, g: str) -> str:  # the config and what granularity g runs
-        first, last = GRANULARITIES[g]
-        ins = base_in + [phase_params[k] for k in range(first + 1, last + 2) if k in phase_params]
+        ins = base_in + [phase_params[k] for k in phases_of(g) if k in phase_params]
         return manifest.config_hash({"config": conf, "inputs": [prints[p] for p in ins], "v": 3})
     partial, term_dir = job.out / "partial.json", job.out / "terminals"
     try:  # --force measures everything again

@@ -140,7 +140,6 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
             for g, r in enumerate(runs):
                 mg = {key: float(v[g]) for key, v in m.items()}
                 nan_total[g] += mg.get("nan_resets", 0.0)
-                # Reward is beta in {0, 1} (constant) per episode, so mean return = success rate.
                 # Success rate: the finished episodes that succeeded (under the constant reward
                 # the mean return is the same number; under foresight it is success x p_phi).
                 rate = mg["successes"] / max(mg["episodes"], 1.0) if "successes" in mg else mg["mean_return"]
