@@ -26,6 +26,9 @@ DEBUG = typer.Option(False, "--debug", help="show full tracebacks")
 FORCE = typer.Option(False, "--force", help="redo the stage even if its outputs are up to date")
 PLAN = typer.Option(False, "--plan", help="print the stages, run nothing")
 ISOLATE = typer.Option(False, "--isolate", help="run each stage in its own process")
+OVERLAP = typer.Option(None, "--overlap/--no-overlap", show_default="on where a GPU is present",
+                       help="run the stages off the critical path (the base's terminal states, the first "
+                            "evaluation) in their own processes beside the others")
 
 
 def _setup(config: str, overrides: list[str], debug: bool):
@@ -129,10 +132,17 @@ def status(ctx: typer.Context, run_dir: Path = typer.Argument(..., help="a run d
 
 
 def _plan(name: str, plan, ctx: typer.Context, config: str, debug: bool, plan_only: bool,
-          isolate: bool, clock_file: str | None = None) -> None:
-    """Run `plan(cfg)`'s stage commands (one process unless `isolate`)."""
+          isolate: bool, clock_file: str | None = None, overlap: bool | None = None) -> None:
+    """Run `plan(cfg)`'s stage commands (one process unless `isolate`; with `overlap`, the
+    side steps beside the others, frx.lanes)."""
+    from frx.compiled import gpu_present
+
     cfg = _setup(config, ctx.args, debug)  # fail on a bad override before any stage starts
     plan = plan(cfg)
+    overlap = gpu_present() if overlap is None else overlap
+    needs = pipeline.plan_needs(plan, cfg) if overlap else None
+    if overlap and not plan_only:
+        _share_the_gpu()
     t0 = time.time()
     clock = None
     if clock_file and not plan_only:
@@ -142,8 +152,9 @@ def _plan(name: str, plan, ctx: typer.Context, config: str, debug: bool, plan_on
         # killed at a time limit still counts what it spent); the report sums them.
         clock = WallClock(Path(cfg.run_dir) / clock_file)
     try:
+        side_log = Path(cfg.run_dir) / "logs" / f"{name}_side.log"
         rc, times = pipeline.run_plan(name, plan, config, pipeline.plan_overrides(ctx.args), debug, plan_only,
-                                      isolate, run_cli, clock)
+                                      isolate, run_cli, clock, needs, side_log)
     finally:
         if clock is not None:
             clock.stop()
@@ -155,22 +166,33 @@ def _plan(name: str, plan, ctx: typer.Context, config: str, debug: bool, plan_on
                    + (f"{cfg.run_dir}/report/report.md" if plan[-1] == ["report"] else str(cfg.run_dir)))
 
 
+def _share_the_gpu() -> None:
+    """This process's GPU memory taken as needed (as the side lane's, `pipeline.side_env`), not
+    75 % of the card at start, so the two lanes' processes fit on one card. XLA reads it once,
+    when JAX starts its backends: a process that has already computed keeps what it took."""
+    from jax._src import xla_bridge
+
+    if not xla_bridge.backends_are_initialized():
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
 @app.command("backward", context_settings=_EXTRA)
 def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
-             plan_only: bool = PLAN, isolate: bool = ISOLATE) -> None:
+             plan_only: bool = PLAN, isolate: bool = ISOLATE, overlap: bool | None = OVERLAP) -> None:
     """Backward foresight induction (Algorithm 1), k = K..1, through the stage artifacts.
     Re-running it after completion does no work; an interrupted stage resumes."""
-    _plan("backward", lambda cfg: pipeline.backward_plan(), ctx, config, debug, plan_only, isolate)
+    _plan("backward", lambda cfg: pipeline.backward_plan(), ctx, config, debug, plan_only, isolate,
+          overlap=overlap)
 
 
 @app.command("reproduce", context_settings=_EXTRA)
 def reproduce(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
-              plan_only: bool = PLAN, isolate: bool = ISOLATE) -> None:
+              plan_only: bool = PLAN, isolate: bool = ISOLATE, overlap: bool | None = OVERLAP) -> None:
     """From an empty run directory to the report (what `make reproduce` runs): demos, bases,
     constant-reward residuals, evaluate, backward, evaluate, report. Finished stages are
     skipped and an interrupted one resumes, so a run cut by a time limit goes on where it stopped."""
     _plan("reproduce", lambda cfg: pipeline.reproduce_plan(grouped=bool(cfg.residual.grouped)), ctx,
-          config, debug, plan_only, isolate, "reproduce_times.json")
+          config, debug, plan_only, isolate, "reproduce_times.json", overlap)
 
 
 def run_cli(args: list[str]) -> int:

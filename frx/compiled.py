@@ -17,11 +17,17 @@ _MAPS = "/proc/self/maps"
 CPU_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 
 
+def gpu_present() -> bool:
+    """Whether this machine has an NVIDIA GPU JAX can use (the driver's device node, or JAX's
+    CUDA plugin installed), judged without starting JAX's backends."""
+    return os.path.exists("/dev/nvidiactl") or any(
+        importlib.util.find_spec(m) for m in ("jax_cuda12_plugin", "jax_cuda13_plugin"))
+
+
 def use_cpu_compile_flags() -> None:
     """Add CPU_XLA_FLAGS to XLA_FLAGS (before JAX starts its backends, which read it once) where
     no GPU is present and the flag is not already set either way."""
-    if os.path.exists("/dev/nvidiactl") or any(
-            importlib.util.find_spec(m) for m in ("jax_cuda12_plugin", "jax_cuda13_plugin")):
+    if gpu_present():
         return
     flags = os.environ.get("XLA_FLAGS", "")
     add = [f for f in CPU_XLA_FLAGS if f.split("=")[0] not in flags]

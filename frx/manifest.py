@@ -122,7 +122,11 @@ def write(out_dir: Path, stage: str, config: dict, inputs: list[Path], metrics: 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write beside `path`, then rename: a reader never sees half a file."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    # Named by process and thread: two writers of one file (`frx reproduce --overlap`'s lanes)
+    # never share a temporary.
+    import threading
+
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
 
@@ -155,13 +159,15 @@ def run_scale(run_dir: Path) -> str | None:
 class WallClock:
     """Wall time of one invocation of a multi-stage command, per stage, appended to a JSON log
     that a background thread refreshes every `every` seconds: an invocation killed at a time
-    limit still leaves what it spent (to within `every`), so resumed runs add up honestly."""
+    limit still leaves what it spent (to within `every`), so resumed runs add up honestly.
+    Stages may be in flight together (`frx reproduce --overlap`): each is timed on its own, and
+    the invocation's `wall_s` is the wall clock's, not their sum."""
 
     def __init__(self, path: Path, every: float = 10.0):
         import datetime
         import threading
 
-        self.path, self.t0, self.done, self.current = Path(path), time.time(), {}, None
+        self.path, self.t0, self.done, self.current = Path(path), time.time(), {}, {}
         try:
             self.log = json.loads(self.path.read_text())
         except (OSError, json.JSONDecodeError):
@@ -180,8 +186,7 @@ class WallClock:
     def _write(self) -> None:
         with self._lock:
             now, stages = time.time(), dict(self.done)
-            if self.current:
-                name, t = self.current
+            for name, t in self.current.items():
                 stages[name] = stages.get(name, 0.0) + now - t
             self.entry["stages"] = {k: round(v, 1) for k, v in stages.items()}
             self.entry["wall_s"] = round(now - self.t0, 1)
@@ -190,22 +195,29 @@ class WallClock:
 
     def begin(self, stage: str) -> None:
         with self._lock:
-            self.current = (stage, time.time())
+            self.current[stage] = time.time()
         self._write()
 
-    def end(self) -> None:
-        with self._lock:  # the heartbeat never sees the stage both done and in flight
-            name, t = self.current
+    def end(self, stage: str | None = None) -> None:
+        """End `stage` (default: the one in flight)."""
+        with self._lock:  # the heartbeat never sees a stage both done and in flight
+            name = stage if stage is not None else next(iter(self.current))
+            t = self.current.pop(name)
             self.done[name] = self.done.get(name, 0.0) + time.time() - t
-            self.current = None
         self._write()
+
+    def beside(self, stage: str) -> None:
+        """Record that `stage` ran in the side lane (its time overlaps the main lane's)."""
+        with self._lock:
+            side = self.entry.setdefault("beside", [])
+            if stage not in side:
+                side.append(stage)
 
     def stop(self) -> None:
         self._halt.set()
-        if self.current:
-            self.end()
-        else:
-            self._write()
+        for name in list(self.current):
+            self.end(name)
+        self._write()
 
 
 def wall_times(path: Path) -> dict | None:
@@ -220,3 +232,12 @@ def wall_times(path: Path) -> dict | None:
             out[k] = round(out.get(k, 0.0) + float(v), 1)
     out["total"] = round(sum(float(r.get("wall_s", 0.0)) for r in runs), 1)
     return out
+
+
+def beside_stages(path: Path) -> list[str]:
+    """The stages any logged invocation ran in the side lane (`frx reproduce --overlap`)."""
+    try:
+        runs = json.loads(Path(path).read_text())["runs"]
+    except (OSError, json.JSONDecodeError, KeyError):
+        return []
+    return list(dict.fromkeys(st for r in runs for st in r.get("beside", [])))

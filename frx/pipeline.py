@@ -65,6 +65,14 @@ class Job:
     def path(self, rel: str) -> Path:
         return self.run_dir / rel
 
+    def has(self, rel: str) -> bool:
+        """`rel` exists and the artifact that holds it is finished (its manifest written): a
+        stage running beside this one (`frx reproduce --overlap`) may be writing it right now."""
+        from frx import manifest
+
+        own = _owner_rel(rel)
+        return self.path(rel).exists() and (own is None or (self.path(own) / manifest.NAME).exists())
+
     @cached_property
     def inputs(self) -> list[Path]:
         return [self.path(r) for r in self.stage.reads(self)]
@@ -117,7 +125,7 @@ def _evaluate_reads(job: Job) -> list[str]:
     methods evaluate measures are those whose policies exist."""
     made = [f"residual/{r}/phase_{k}/params" for r in ("constant", "foresight") for k in range(1, K + 1)]
     made += [f"predictor/phase_{k}/params" for k in range(1, K)]
-    return BASES + oracle_banks(job) + [p for p in made if job.path(p).exists()]
+    return BASES + oracle_banks(job) + [p for p in made if job.has(p)]
 
 
 def bank_prefix(run_dir: Path, prefix: str, phases: tuple[str, ...] = PHASES) -> str:
@@ -287,8 +295,76 @@ def owner(path: Path, run_dir: Path) -> str | None:
         rel = Path(path).resolve().relative_to(Path(run_dir).resolve()).as_posix()
     except ValueError:
         return None
+    return _owner_rel(rel)
+
+
+def _owner_rel(rel: str) -> str | None:
     hits = [n.rel for n in graph() if rel == n.rel or rel.startswith(n.rel + "/")]
     return max(hits, key=len) if hits else None
+
+
+# ---- a plan's dependencies: which steps may run beside one another -----------------------------
+
+# Stages that may run in `frx reproduce --overlap`'s side lane, beside the main lane: off
+# Algorithm 1's critical path (the base's terminal states; the first evaluation's base and
+# constant-reward rows), so the GPU works on them while the main lane compiles or sets up.
+SIDE_STAGES = ("collect-terminals", "evaluate")
+
+
+def step_phases(args: list[str]) -> list[int | None]:
+    """The phases one plan step runs (`--phase 1,2,3`: three), [None] for a stage without."""
+    if "--phase" not in args:
+        return [None]
+    return [int(x) for x in args[args.index("--phase") + 1].split(",")]
+
+
+def step_reward(args: list[str]) -> str | None:
+    return next((a.split("=", 1)[1] for a in args if a.startswith("reward=")), None)
+
+
+def step_outputs(args: list[str]) -> list[str]:
+    """The artifact directories (relative to run_dir) one plan step writes."""
+    stage = STAGES[args[0]]
+    return [stage.out.format(k=k, reward=step_reward(args)) for k in step_phases(args)]
+
+
+class _PlannedJob(Job):
+    """A job as it will run at its place in a plan: the artifacts earlier steps make exist."""
+
+    def __init__(self, stage: Stage, cfg: Any, made: set[str]):
+        super().__init__(stage, cfg)
+        self.made = made
+
+    def has(self, rel: str) -> bool:
+        return _owner_rel(rel) in self.made
+
+
+def plan_needs(plan: list[list[str]], cfg: Any) -> list[set[int]]:
+    """For each step, the earlier steps it must wait for: those that make an artifact it reads
+    (its stage's `reads`, evaluated as of its place in the plan) or that write the same
+    artifact directory (the two evaluations)."""
+    from frx.config import at_phase
+
+    made: dict[str, int] = {}
+    needs = []
+    for j, args in enumerate(plan):
+        stage, reads = STAGES[args[0]], set()
+        for k in step_phases(args):
+            c = at_phase(cfg, k).copy()
+            if step_reward(args):
+                c.reward = step_reward(args)
+            reads |= {_owner_rel(r) for r in stage.reads(_PlannedJob(stage, c, set(made)))}
+        mine = step_outputs(args)
+        needs.append({made[r] for r in reads | set(mine) if r in made})
+        made.update({r: j for r in mine})
+    return needs
+
+
+def side_steps(plan: list[list[str]]) -> set[int]:
+    """The steps `--overlap` runs in the side lane: those of SIDE_STAGES, but the last
+    evaluation (the report reads it, and nothing would run beside it)."""
+    last_eval = max((i for i, a in enumerate(plan) if a[0] == "evaluate"), default=-1)
+    return {i for i, a in enumerate(plan) if a[0] in SIDE_STAGES and i != last_eval}
 
 
 def command_for(rel: str) -> str:
@@ -381,36 +457,128 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
 
 # ---- running a plan of stages -------------------------------------------------------------------
 
+def _say(line: str) -> None:
+    """One whole line to stdout: the two lanes print from two threads, and print() writes the
+    text and its newline apart."""
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
 def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str], debug: bool,
              plan_only: bool, isolate: bool, run_one: Callable[[list[str]], int],
-             clock=None) -> tuple[int, list[tuple[str, float]]]:
+             clock=None, needs: list[set[int]] | None = None, side_log: Path | None = None,
+             ) -> tuple[int, list[tuple[str, float]]]:
     """Run stage commands in order, in this process (`run_one`: compiled programs are shared
     between stages) or each in its own (`isolate`); stop at the first failure. Returns (exit
-    code, [(stage, seconds)])."""
+    code, [(stage, seconds)]). With `needs` (`plan_needs`: --overlap), the side steps
+    (`side_steps`) run in a side lane, each in its own process (output to `side_log`), beside
+    the main lane (frx.lanes)."""
     import subprocess
 
     from frx.compiled import release_if_many_maps
 
-    times = []
-    for i, stage_args in enumerate(plan, 1):
-        cmd = [*stage_args, "--config", config, *overrides] + (["--debug"] if debug else [])
-        print(f"{name} [{i}/{len(plan)}] frx {' '.join(cmd)}", flush=True)
-        if plan_only:
-            continue
-        t = time.time()
+    cmd_of = lambda i: [*plan[i], "--config", config, *overrides] + (["--debug"] if debug else [])  # noqa: E731
+    side = side_steps(plan) if needs is not None else set()
+    tag = lambda i: f"{name} [{i + 1}/{len(plan)}]"  # noqa: E731
+    if plan_only:
+        for i in range(len(plan)):
+            after = ", ".join(str(j + 1) for j in sorted(needs[i])) if needs is not None else ""
+            where = f" (beside the main lane, after {after})" if i in side else ""
+            print(f"{tag(i)}{where} frx {' '.join(cmd_of(i))}", flush=True)
+        return 0, []
+
+    def main_step(i: int) -> int:
+        _say(f"{tag(i)} frx {' '.join(cmd_of(i))}")
         if clock is not None:
-            clock.begin(" ".join(stage_args))
-        rc = subprocess.run([sys.executable, "-m", "frx.cli", *cmd]).returncode if isolate else run_one(cmd)
-        if not isolate:
+            clock.begin(" ".join(plan[i]))
+        try:
+            if isolate:
+                return subprocess.run([sys.executable, "-m", "frx.cli", *cmd_of(i)]).returncode
+            rc = run_one(cmd_of(i))
             release_if_many_maps()  # a CPU process would otherwise run out of memory maps
-        times.append((" ".join(stage_args), time.time() - t))
+            return rc
+        finally:
+            if clock is not None:
+                clock.end(" ".join(plan[i]))
+
+    if needs is None:
+        times = []
+        for i in range(len(plan)):
+            t = time.time()
+            rc = main_step(i)
+            times.append((" ".join(plan[i]), time.time() - t))
+            if rc != 0:
+                print(f"frx: error: {name} stopped at stage {i + 1} (`frx {' '.join(plan[i])}`, exit {rc}); "
+                      f"fix it and re-run {name}: finished stages are skipped", file=sys.stderr)
+                return rc, times
+        return 0, times
+    return _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
+
+
+def side_env() -> dict[str, str]:
+    """A side-lane process's environment: GPU memory taken as needed, not 75 % of the card at
+    start (XLA's default), so it and the main lane's process fit on one card together."""
+    import os
+
+    return {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+
+
+def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log):
+    import subprocess
+    import threading
+
+    from frx.lanes import Lanes
+
+    running: dict[int, subprocess.Popen] = {}
+    lock = threading.Lock()
+
+    def side_step(i: int) -> int:
+        _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} (output: {side_log})")
         if clock is not None:
-            clock.end()
-        if rc != 0:
-            print(f"frx: error: {name} stopped at stage {i} (`frx {' '.join(stage_args)}`, exit {rc}); "
-                  f"fix it and re-run {name}: finished stages are skipped", file=sys.stderr)
-            return rc, times
-    return 0, times
+            clock.begin(" ".join(plan[i]))
+            clock.beside(" ".join(plan[i]))
+        try:
+            side_log.parent.mkdir(parents=True, exist_ok=True)
+            with open(side_log, "a") as log:
+                log.write(f"\n== {tag(i)} frx {' '.join(cmd_of(i))}\n")
+                log.flush()
+                with lock:
+                    p = running[i] = subprocess.Popen([sys.executable, "-m", "frx.cli", *cmd_of(i)],
+                                                      stdout=log, stderr=subprocess.STDOUT, env=side_env())
+                rc = p.wait()
+        finally:
+            if clock is not None:
+                clock.end(" ".join(plan[i]))
+        return rc
+
+    def stop_side() -> None:
+        with lock:
+            procs = [p for p in running.values() if p.poll() is None]
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+    def event(what: str, i: int, s: float, rc: int, lane: str) -> None:
+        if what != "end" or lane != "side":
+            return
+        if rc == 0:
+            _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} done in {s:.1f}s")
+        else:
+            _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} failed (exit {rc}; see "
+                 f"{side_log}); the main lane runs it again where it is needed")
+
+    lanes = Lanes(plan, needs, side, main_step, side_step, stop_side, event)
+    rc = lanes.run()
+    times = [(" ".join(plan[i]), s) for i, s, _ in lanes.times]
+    if rc != 0:
+        i = next(i for i, _, lane in reversed(lanes.times) if lane == "main")
+        print(f"frx: error: {name} stopped at stage {i + 1} (`frx {' '.join(plan[i])}`, exit {rc}); "
+              f"fix it and re-run {name}: finished stages are skipped", file=sys.stderr)
+    return rc, times
 
 
 def plan_overrides(args: list[str]) -> list[str]:

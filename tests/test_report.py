@@ -103,6 +103,17 @@ def test_report_names_each_stages_card_and_how_the_predictor_data_was_made(tmp_p
     assert s["wall_time_s"] == {"collect-demos": 100.0, "evaluate": 50.0, "total": 156.0}
     assert s["stage_device"] == {"collect-demos": "NVIDIA H100 80GB HBM3 + NVIDIA H200",
                                  "evaluate": "NVIDIA H200"}
+    assert s["stages_beside"] == []
+    # --overlap: a stage that ran beside the main lane is marked, and the total stays the wall
+    # clock's (40 s of terminal states inside the 61 s invocation), not the stages' sum
+    (run / "reproduce_times.json").write_text(json.dumps({"runs": [
+        {"device": "NVIDIA H200", "stages": {"train-residual": 50.0, "collect-terminals --phase 2": 40.0},
+         "wall_s": 61.0, "beside": ["collect-terminals --phase 2"]}]}))
+    s = report.write(run, tmp_path / "out", "paper")
+    assert s["wall_time_s"]["total"] == 61.0 and s["stages_beside"] == ["collect-terminals --phase 2"]
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "| collect-terminals --phase 2 (beside) | 40.0 | NVIDIA H200 |" in md
+    assert "| train-residual | 50.0 | NVIDIA H200 |" in md
 
 
 def test_the_paper_claims_are_checked_against_the_runs_numbers():

@@ -38,3 +38,22 @@ def test_wall_clock_logs_in_flight_stage_and_sums_invocations(tmp_path):
     assert 0.1 <= w["train-base"] < 1.0
     assert w["total"] >= w["collect-demos"] + w["train-base"] - 0.1
     assert wall_times(tmp_path / "missing.json") is None
+
+
+def test_stages_in_flight_together_are_each_timed_and_the_wall_is_not_their_sum(tmp_path):
+    """`frx reproduce --overlap`: a side-lane stage runs while a main-lane one does."""
+    log = tmp_path / "reproduce_times.json"
+    c = WallClock(log, every=0.05)
+    c.begin("train-residual")
+    c.begin("collect-terminals --phase 2")
+    c.beside("collect-terminals --phase 2")
+    time.sleep(0.5)
+    c.end("collect-terminals --phase 2")
+    time.sleep(0.3)
+    c.stop()  # ends the main-lane stage still in flight
+    run = json.loads(log.read_text())["runs"][0]  # seconds to 0.1
+    assert 0.5 <= run["stages"]["collect-terminals --phase 2"] <= 0.7
+    assert 0.8 <= run["stages"]["train-residual"] <= 1.1
+    assert run["wall_s"] < run["stages"]["train-residual"] + run["stages"]["collect-terminals --phase 2"]
+    assert run["beside"] == ["collect-terminals --phase 2"]
+    assert wall_times(log)["total"] == run["wall_s"]

@@ -352,6 +352,11 @@ def stage(job) -> dict:
     g = list(GRANULARITIES) if g == "all" else ([g] if isinstance(g, str) else list(g))
     all_g = [x for x in GRANULARITIES if x in g]
     params = lambda reward, k: m.residual_dir(run_dir, reward, k) / "params"  # noqa: E731
+    # The residuals and predictors it uses are those its job read as it started (finished
+    # artifacts only): a stage running beside it (`frx reproduce --overlap`) may finish one
+    # meanwhile, which the manifest would then not list.
+    have = {Path(p).resolve() for p in job.inputs}
+    made = lambda path: Path(path).resolve() in have  # noqa: E731
 
     def covering(phases: set[int]) -> list[str]:  # the granularities whose phases all have a policy
         return [g for g in all_g if set(phases_of(g)) <= phases]
@@ -362,7 +367,7 @@ def stage(job) -> dict:
     # residual acts only in its phase), so that is what each rate is keyed by (below).
     methods = {"base_e2e": (m.end_to_end(bases, task, net), [g for g in all_g if g == "full"], {}),
                "base_chained": (m.chained(bases, None, task, net), all_g, {})}
-    const = {k for k in (1, 2, 3) if params("constant", k).exists()}
+    const = {k for k in (1, 2, 3) if made(params("constant", k))}
     if const:
         zero = m.zero_residual(task, net)
         res = tuple(m.load_residual(task, net, run_dir, "constant", k) if k in const else zero
@@ -370,7 +375,7 @@ def stage(job) -> dict:
         methods["residual"] = (m.chained(bases, res, task, net), covering(const),
                                {k: params("constant", k) for k in sorted(const)})
         # ROTATE has no next phase: the foresight method's phase 3 is the constant-reward residual.
-        fore = {k for k in (1, 2) if params("foresight", k).exists()}
+        fore = {k for k in (1, 2) if made(params("foresight", k))}
         if fore:
             fs = tuple(m.load_residual(task, net, run_dir, "foresight", k) if k in fore else zero
                        for k in (1, 2)) + (res[2],)
@@ -386,7 +391,7 @@ def stage(job) -> dict:
     net_p, scorers = build.predictor(cfg), {}
     images = renderer(task)
     for k, gran in zip((1, 2), SCORED_GRANULARITIES, strict=True):
-        if (run_dir / "predictor" / f"phase_{k}" / "params").exists():
+        if made(run_dir / "predictor" / f"phase_{k}" / "params"):
             like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
             pp, f = fit_predictor.load(run_dir, k, like), jax.jit(fit_predictor.shaping(net_p))
             scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))

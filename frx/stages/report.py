@@ -143,6 +143,7 @@ def summarize(run_dir: Path, scale: str) -> dict:
             "scale": scale, "wall_time_s": walls, "episodes_per_seed": ev.get("episodes_per_seed"),
             "seeds": ev.get("seeds"), "success": success, "predictor": predictor, "terminal_score": scores,
             "stage_device": stage_devices(run_dir, manifests, walls),
+            "stages_beside": manifest.beside_stages(run_dir / "reproduce_times.json"),
             "predictor_data": predictor_data(run_dir)}
 
 
@@ -329,8 +330,15 @@ def write(run_dir: Path, out_dir: Path, scale: str) -> dict:
         if png.exists():
             (out_dir / f"reliability_{k}.png").write_bytes(png.read_bytes())
             lines.append(f"![reliability {BOUNDARIES[k]}](reliability_{k}.png)")
-    lines += ["", "## Stage wall times (s)", "", "| stage | seconds | card |", "|---|---|---|"]
-    lines += [f"| {k} | {v} | {s['stage_device'].get(k, '')} |" for k, v in s["wall_time_s"].items()]
+    lines += ["", "## Stage wall times (s)", ""]
+    beside = s.get("stages_beside") or []
+    if beside:
+        lines += ["Stages marked *beside* ran in a process of their own beside the others (`frx "
+                  "reproduce --overlap`): their seconds overlap the rest, and the total is the wall "
+                  "clock's, not the column's sum.", ""]
+    lines += ["| stage | seconds | card |", "|---|---|---|"]
+    lines += [f"| {k}{' (beside)' if k in beside else ''} | {v} | {s['stage_device'].get(k, '')} |"
+              for k, v in s["wall_time_s"].items()]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
     return s
 

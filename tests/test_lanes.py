@@ -1,0 +1,150 @@
+"""`frx reproduce --overlap`: the steps off Algorithm 1's critical path run in a side lane,
+beside the main lane, each only once every artifact it reads is finished; a side failure is
+run again by the main lane, a main failure stops the side lane."""
+
+import threading
+import time
+
+import pytest
+
+from frx import config, pipeline
+from frx.lanes import Lanes
+
+
+def _reproduce(tmp_path):
+    plan = pipeline.reproduce_plan()
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
+    return plan, pipeline.plan_needs(plan, cfg)
+
+
+def test_the_reproduce_plans_dependencies_follow_the_artifacts_each_stage_reads(tmp_path):
+    plan, needs = _reproduce(tmp_path)
+    at = {" ".join(a): i for i, a in enumerate(plan)}
+    demos, base = at["collect-demos"], at["train-base"]
+    const = at["train-residual --phase 1,2,3 reward=constant"]
+    term2, term1 = at["collect-terminals --phase 2"], at["collect-terminals --phase 1"]
+    fores2 = at["train-residual --phase 2 reward=foresight"]
+    fit2, fit1 = at["fit-predictor --phase 2"], at["fit-predictor --phase 1"]
+    first_eval, last_eval = [i for i, a in enumerate(plan) if a == ["evaluate"]]
+    # The base's terminal states need the base alone; labels from pi_{k+1} need its residual.
+    assert needs[term2] == needs[term1] == {demos, base}
+    assert needs[at["label-rollouts --phase 2"]] == {base, const, term2}
+    assert needs[at["label-rollouts --phase 1"]] == {base, fores2, term1}
+    # The first evaluation: the bases and the constant residuals; the last: every policy and
+    # predictor, and the first evaluation (the same artifact directory).
+    assert needs[first_eval] == {demos, base, const}
+    assert {const, fores2, at["train-residual --phase 1 reward=foresight"], fit2, fit1, first_eval} \
+        <= needs[last_eval]
+    assert pipeline.side_steps(plan) == {first_eval, term2, term1}
+    assert all(j < i for i, n in enumerate(needs) for j in n)
+
+
+def _fake_lanes(plan, needs, side, seconds, fail_side=(), fail_main=()):
+    """Lanes whose steps sleep `seconds[i]` and record when they ran and where."""
+    log, lock, stopped = [], threading.Lock(), threading.Event()
+    runs = {}
+
+    def step(lane):
+        def run(i):
+            t = time.monotonic()
+            end = t + seconds[i]
+            while time.monotonic() < end and not (lane == "side" and stopped.is_set()):
+                time.sleep(0.005)
+            with lock:
+                log.append((i, lane, t, time.monotonic()))
+                runs[i] = runs.get(i, 0) + 1
+            if lane == "side" and stopped.is_set():
+                return 143
+            fails = {*(("side", j) for j in fail_side), *(("main", j) for j in fail_main)}
+            return 1 if (lane, i) in fails else 0
+        return run
+
+    lanes = Lanes(plan, needs, side, step("main"), step("side"), stopped.set)
+    return lanes, log, runs
+
+
+def test_side_steps_run_beside_the_main_lane_and_never_before_what_they_read(tmp_path):
+    plan, needs = _reproduce(tmp_path)
+    side = pipeline.side_steps(plan)
+    seconds = [0.05] * len(plan)
+    const = plan.index(["train-residual", "--phase", "1,2,3", "reward=constant"])
+    seconds[const] = 0.6  # the long constant-reward training the terminal states run beside
+    for i in side:
+        seconds[i] = 0.25
+    lanes, log, runs = _fake_lanes(plan, needs, side, seconds)
+    t0 = time.monotonic()
+    assert lanes.run() == 0
+    wall = time.monotonic() - t0
+    spans = {i: (t, e) for i, _, t, e in log}
+    assert set(spans) == set(range(len(plan))) and all(n == 1 for n in runs.values())
+    assert {i for i, lane, *_ in log if lane == "side"} == side
+    for i, n in enumerate(needs):  # nothing starts before every step it needs has finished
+        assert all(spans[j][1] <= spans[i][0] for j in n), (plan[i], [plan[j] for j in n])
+    # Both terminal collections ran while the constant residuals trained, so the lanes took
+    # less than the steps' summed time by about their 0.5 s.
+    term = [i for i in side if plan[i][0] == "collect-terminals"]
+    assert all(spans[i][0] < spans[const][1] for i in term)
+    assert wall < sum(seconds) - 0.4, (wall, sum(seconds))
+
+
+def test_a_side_failure_is_run_again_by_the_main_lane_where_it_is_needed(tmp_path):
+    plan, needs = _reproduce(tmp_path)
+    side = pipeline.side_steps(plan)
+    term2 = plan.index(["collect-terminals", "--phase", "2"])
+    lanes, log, runs = _fake_lanes(plan, needs, side, [0.01] * len(plan), fail_side=[term2])
+    assert lanes.run() == 0
+    assert [lane for i, lane, *_ in log if i == term2] == ["side", "main"]
+    label2 = plan.index(["label-rollouts", "--phase", "2"])
+    main_term2 = next(e for i, lane, _, e in log if i == term2 and lane == "main")
+    assert main_term2 <= next(t for i, _, t, _ in log if i == label2)
+    assert all(runs[i] == 1 for i in range(len(plan)) if i != term2)
+
+
+def test_a_main_failure_stops_the_side_lane_and_runs_nothing_after_it(tmp_path):
+    plan, needs = _reproduce(tmp_path)
+    side = pipeline.side_steps(plan)
+    const = plan.index(["train-residual", "--phase", "1,2,3", "reward=constant"])
+    seconds = [0.01] * len(plan)
+    seconds[const] = 0.2
+    term2 = plan.index(["collect-terminals", "--phase", "2"])
+    seconds[term2] = 30.0  # in flight beside when the main lane fails: stopped, not waited for
+    lanes, log, runs = _fake_lanes(plan, needs, side, seconds, fail_main=[const])
+    t0 = time.monotonic()
+    assert lanes.run() == 1
+    assert time.monotonic() - t0 < 10.0
+    assert max(i for i, lane, *_ in log if lane == "main") == const
+    assert runs.get(term2) == 1 and not any(i > const and lane == "main" for i, lane, *_ in log)
+
+
+def test_a_failed_side_process_is_reported_and_the_main_lane_runs_it(tmp_path, capsys):
+    """The side lane's real process (a stage that refuses: its run directory does not exist)
+    writes to the side log; the main lane then runs that step itself."""
+    plan = [["collect-demos"], ["collect-terminals", "--phase", "2"], ["train-base"]]
+    needs = [set(), {0}, {0}]
+    ran = []
+    log = tmp_path / "logs" / "side.log"
+    over = ["scale=smoke", f"run_dir={tmp_path / 'absent'}"]
+    rc, times = pipeline.run_plan("reproduce", plan, "wrench", over, False, False, False,
+                                  lambda cmd: ran.append(cmd[:3]) or 0, needs=needs, side_log=log)
+    assert rc == 0
+    assert ran[0] == ["collect-demos", "--config", "wrench"]
+    assert ["collect-terminals", "--phase", "2"] in ran
+    out = capsys.readouterr().out
+    assert "beside the main lane: frx collect-terminals --phase 2 failed (exit 2" in out
+    assert "does not exist" in log.read_text()
+    assert sorted(s for s, _ in times).count("collect-terminals --phase 2") == 2
+
+
+@pytest.mark.parametrize("made", [False, True])
+def test_evaluate_reads_only_finished_residuals(tmp_path, made):
+    """A residual whose params exist but whose manifest does not (its stage is still writing,
+    beside) is not one evaluate reads."""
+    from frx import manifest
+
+    run = tmp_path / "run"
+    d = run / "residual" / "foresight" / "phase_2"
+    (d / "params").mkdir(parents=True)
+    if made:
+        (d / manifest.NAME).write_text("{}")
+    job = pipeline.Job(pipeline.STAGES["evaluate"], config.load("wrench", ["scale=smoke", f"run_dir={run}"]))
+    assert (d / "params" in job.inputs) is made
