@@ -96,6 +96,11 @@ def _command(stage: pipeline.Stage):
     for name, help_ in stage.options:
         params.append(P(name, P.KEYWORD_ONLY, annotation=Path | None,
                         default=typer.Option(None, f"--{name}", help=help_)))
+    if stage.precompile:
+        params.append(P("compile_only", P.KEYWORD_ONLY, annotation=bool, default=typer.Option(
+            False, "--compile-only", help="set up this stage's programs on stand-in inputs (only the start "
+                                          "banks are read), run them once and stop: they are then in the "
+                                          "compilation cache for the stage itself; writes no output")))
     command.__signature__ = inspect.Signature(params)
     command.__annotations__ = {p.name: p.annotation for p in params}
     command.__doc__ = stage.help
@@ -133,13 +138,13 @@ def status(ctx: typer.Context, run_dir: Path = typer.Argument(..., help="a run d
 
 def _plan(name: str, plan, ctx: typer.Context, config: str, debug: bool, plan_only: bool,
           isolate: bool, clock_file: str | None = None, overlap: bool | None = None) -> None:
-    """Run `plan(cfg)`'s stage commands (one process unless `isolate`; with `overlap`, the
+    """Run `plan(cfg, overlap)`'s stage commands (one process unless `isolate`; with `overlap`, the
     side steps beside the others, frx.lanes)."""
     from frx.compiled import gpu_present
 
     cfg = _setup(config, ctx.args, debug)  # fail on a bad override before any stage starts
-    plan = plan(cfg)
     overlap = gpu_present() if overlap is None else overlap
+    plan = plan(cfg, overlap)
     needs = pipeline.plan_needs(plan, cfg) if overlap else None
     if overlap and not plan_only:
         _share_the_gpu()
@@ -181,7 +186,7 @@ def backward(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
              plan_only: bool = PLAN, isolate: bool = ISOLATE, overlap: bool | None = OVERLAP) -> None:
     """Backward foresight induction (Algorithm 1), k = K..1, through the stage artifacts.
     Re-running it after completion does no work; an interrupted stage resumes."""
-    _plan("backward", lambda cfg: pipeline.backward_plan(), ctx, config, debug, plan_only, isolate,
+    _plan("backward", lambda cfg, overlap: pipeline.backward_plan(), ctx, config, debug, plan_only, isolate,
           overlap=overlap)
 
 
@@ -191,7 +196,8 @@ def reproduce(ctx: typer.Context, config: str = CONFIG, debug: bool = DEBUG,
     """From an empty run directory to the report (what `make reproduce` runs): demos, bases,
     constant-reward residuals, evaluate, backward, evaluate, report. Finished stages are
     skipped and an interrupted one resumes, so a run cut by a time limit goes on where it stopped."""
-    _plan("reproduce", lambda cfg: pipeline.reproduce_plan(grouped=bool(cfg.residual.grouped)), ctx,
+    _plan("reproduce", lambda cfg, overlap: pipeline.reproduce_plan(grouped=bool(cfg.residual.grouped),
+                                                                    overlap=overlap), ctx,
           config, debug, plan_only, isolate, "reproduce_times.json", overlap)
 
 

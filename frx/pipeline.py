@@ -105,11 +105,14 @@ class Stage:
     tracked: bool = True  # writes a manifest: freshness, `frx status`, skipped when up to date
     grouped: bool = False  # several phases run as one call (`--phase 1,2,3`)
     options: tuple[tuple[str, str], ...] = ()  # extra CLI options: (name, help), a path each
+    # "module:function"(jobs): `--compile-only`, the stage's programs set up and run once on
+    # stand-in inputs, its outputs untouched (frx reproduce --overlap runs it beside earlier stages)
+    precompile: str = ""
     check: Callable[[Job], None] | None = None  # refusals that come before any input is read
     help: str = ""
 
-    def function(self) -> Callable:
-        module, name = self.run.split(":")
+    def function(self, which: str = "run") -> Callable:
+        module, name = getattr(self, which).split(":")
         return getattr(importlib.import_module(module), name)
 
 
@@ -176,6 +179,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           lambda job: [f"base/phase_{job.k}/params", bank(job.k)]
           + ([f"predictor/phase_{job.k}/params"] if job.reward == "foresight" else []),
           phases="all", rewards=("constant", "foresight"), grouped=True, check=_last_phase_has_no_foresight,
+          precompile="frx.stages.train_residual:precompile",
           help="PPO on a residual over the frozen base of one phase (reward=constant or foresight). "
                "Several phases train as independent runs in one program (one simulator batch for all)."),
     Stage("collect-terminals", "terminals/phase_{k}", "frx.stages.collect_terminals:stage",
@@ -278,15 +282,30 @@ def backward_plan(n: int = K) -> list[list[str]]:
     return [node.args() for node in UPSTREAM + algorithm1(n)]
 
 
-def reproduce_plan(n: int = K, grouped: bool = True) -> list[list[str]]:
+def reproduce_plan(n: int = K, grouped: bool = True, overlap: bool = False) -> list[list[str]]:
     """`make reproduce` as stage commands: demos, bases, the constant-reward baseline of every
     phase (in one program where `grouped`: residual.grouped), a first evaluation (base and
     residual rows, kept in eval/partial.json so the second pass only adds the foresight rows),
-    backward foresight induction, the full evaluation and the report."""
+    backward foresight induction, the full evaluation and the report. With `overlap` (its side
+    lane runs the evaluations beside Algorithm 1) one more evaluation follows each foresight
+    residual but the last: the foresight rows from phase k's oracle starts need only the
+    residuals of phases k.. (evaluate keys each rate by those), so they are measured while
+    the earlier phases train, and the last evaluation rolls out from GRASP alone. And every
+    residual run has a `--compile-only` step after the demos (its programs need only the start
+    banks' shapes), which the side lane runs while the bases train: ~1-2 minutes of compiling
+    per run that is then off the critical path."""
     constant = ([["train-residual", "--phase", ",".join(map(str, range(1, n + 1))), "reward=constant"]]
                 if grouped else [Node("train-residual", k, "constant").args() for k in range(1, n + 1)])
-    return ([node.args() for node in UPSTREAM] + constant + [["evaluate"]]
-            + [node.args() for node in algorithm1(n)[1:]] + [["evaluate"], ["report"]])
+    backward = []
+    for node in algorithm1(n)[1:]:
+        backward.append(node.args())
+        if overlap and node.stage == "train-residual" and node.k > 1:
+            backward.append(["evaluate"])
+    plan = ([node.args() for node in UPSTREAM] + constant + [["evaluate"]]
+            + backward + [["evaluate"], ["report"]])
+    if overlap:  # every residual run's programs compiled beside train-base, in the order needed
+        plan[1:1] = [[*a, "--compile-only"] for a in plan if a[0] == "train-residual"]
+    return plan
 
 
 def owner(path: Path, run_dir: Path) -> str | None:
@@ -323,7 +342,10 @@ def step_reward(args: list[str]) -> str | None:
 
 
 def step_outputs(args: list[str]) -> list[str]:
-    """The artifact directories (relative to run_dir) one plan step writes."""
+    """The artifact directories (relative to run_dir) one plan step writes (a --compile-only
+    step: none)."""
+    if "--compile-only" in args:
+        return []
     stage = STAGES[args[0]]
     return [stage.out.format(k=k, reward=step_reward(args)) for k in step_phases(args)]
 
@@ -347,24 +369,33 @@ def plan_needs(plan: list[list[str]], cfg: Any) -> list[set[int]]:
 
     made: dict[str, int] = {}
     needs = []
+    compiled: dict[tuple, int] = {}  # (stage, phases, reward) -> its --compile-only step
     for j, args in enumerate(plan):
         stage, reads = STAGES[args[0]], set()
+        what = (args[0], tuple(step_phases(args)), step_reward(args))
+        if "--compile-only" in args:  # reads the start banks only (stand-ins for the rest)
+            compiled[what] = j
+            needs.append({made["demos"]} if "demos" in made else set())
+            continue
         for k in step_phases(args):
             c = at_phase(cfg, k).copy()
             if step_reward(args):
                 c.reward = step_reward(args)
             reads |= {_owner_rel(r) for r in stage.reads(_PlannedJob(stage, c, set(made)))}
         mine = step_outputs(args)
-        needs.append({made[r] for r in reads | set(mine) if r in made})
+        needs.append({made[r] for r in reads | set(mine) if r in made}
+                     | ({compiled.pop(what)} if what in compiled else set()))
         made.update({r: j for r in mine})
     return needs
 
 
 def side_steps(plan: list[list[str]]) -> set[int]:
     """The steps `--overlap` runs in the side lane: those of SIDE_STAGES, but the last
-    evaluation (the report reads it, and nothing would run beside it)."""
+    evaluation (the report reads it, and nothing would run beside it), and the --compile-only
+    steps (compiling is host work: it runs beside a stage that keeps the GPU busy)."""
     last_eval = max((i for i, a in enumerate(plan) if a[0] == "evaluate"), default=-1)
-    return {i for i, a in enumerate(plan) if a[0] in SIDE_STAGES and i != last_eval}
+    return {i for i, a in enumerate(plan)
+            if (a[0] in SIDE_STAGES and i != last_eval) or "--compile-only" in a}
 
 
 def command_for(rel: str) -> str:
@@ -416,7 +447,10 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
     from frx.compiled import fresh_staging_caches
 
     t0 = time.time()
-    jobs = [Job(stage, c, force, dict(options or {})) for c in cfgs]
+    options = dict(options or {})
+    if options.pop("compile_only", False):
+        return _precompile(stage, [Job(stage, c, force, options) for c in cfgs])
+    jobs = [Job(stage, c, force, options) for c in cfgs]
     for job in jobs:
         _check_phase(job)
         if stage.check:
@@ -453,6 +487,30 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
         manifest.write(job.out, stage.name, config.select(job.cfg, list(stage.keys)), job.inputs, m,
                        time.time() - t0)
         manifest.mark_run(job.run_dir, str(job.cfg.task_name), str(job.cfg.scale_name))
+
+
+def _precompile(stage: Stage, jobs: list[Job]) -> None:
+    """`--compile-only`: nothing to do where every output is up to date already; else the
+    stage's programs compiled (and run once) on stand-in inputs, into the persistent
+    compilation cache, so the stage itself later finds them there."""
+    from frx import config, manifest
+    from frx.compiled import fresh_staging_caches
+
+    if not stage.precompile:
+        raise errors.Refused(f"frx {stage.name} has no --compile-only")
+    for job in jobs:
+        _check_phase(job)
+        if stage.check:
+            stage.check(job)
+    fresh = lambda j: all(p.exists() for p in j.inputs) and manifest.is_fresh(  # noqa: E731
+        j.out, stage.name, config.select(j.cfg, list(stage.keys)), j.inputs)
+    if all(fresh(j) for j in jobs):
+        print(f"{stage.name} --compile-only: every output is up to date; nothing to compile")
+        return
+    fresh_staging_caches()
+    t = time.time()
+    stage.function("precompile")(jobs)
+    print(f"{stage.name} --compile-only: its programs compiled and run once in {time.time() - t:.1f}s")
 
 
 # ---- running a plan of stages -------------------------------------------------------------------

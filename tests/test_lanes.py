@@ -148,3 +148,38 @@ def test_evaluate_reads_only_finished_residuals(tmp_path, made):
         (d / manifest.NAME).write_text("{}")
     job = pipeline.Job(pipeline.STAGES["evaluate"], config.load("wrench", ["scale=smoke", f"run_dir={run}"]))
     assert (d / "params" in job.inputs) is made
+
+
+def test_with_overlap_the_foresight_rows_from_later_phases_are_measured_beside_earlier_training(tmp_path):
+    """`reproduce_plan(overlap=True)`: an evaluation after the phase-2 foresight residual (its
+    INSERT- and ROTATE-first rows need nothing of phase 1) runs beside phase 1's stages."""
+    plan = pipeline.reproduce_plan(overlap=True)
+    others = lambda p: [a for a in p if a != ["evaluate"] and "--compile-only" not in a]  # noqa: E731
+    assert others(plan) == others(pipeline.reproduce_plan())
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
+    needs = pipeline.plan_needs(plan, cfg)
+    evals = [i for i, a in enumerate(plan) if a == ["evaluate"]]
+    fores2 = plan.index(["train-residual", "--phase", "2", "reward=foresight"])
+    fores1 = plan.index(["train-residual", "--phase", "1", "reward=foresight"])
+    assert len(evals) == 3 and evals[1] == fores2 + 1
+    assert fores2 in needs[evals[1]] and evals[0] in needs[evals[1]] and fores1 not in needs[evals[1]]
+    assert evals[1] in needs[evals[2]] and fores1 in needs[evals[2]]
+    assert {evals[0], evals[1]} <= pipeline.side_steps(plan) and evals[2] not in pipeline.side_steps(plan)
+
+
+def test_with_overlap_every_residual_run_is_compiled_beside_train_base_before_it_trains(tmp_path):
+    plan = pipeline.reproduce_plan(overlap=True)
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
+    needs, side = pipeline.plan_needs(plan, cfg), pipeline.side_steps(plan)
+    runs = [i for i, a in enumerate(plan) if a[0] == "train-residual" and "--compile-only" not in a]
+    pre = [i for i, a in enumerate(plan) if "--compile-only" in a]
+    assert [plan[i][:-1] for i in pre] == [plan[i] for i in runs]  # one each, in training order
+    base = plan.index(["train-base"])
+    assert all(i < base and needs[i] == {0} and i in side for i in pre)  # the start banks alone
+    assert all(p in needs[r] for p, r in zip(pre, runs, strict=True))
+    assert pipeline.step_outputs(plan[pre[0]]) == []
+    # The side lane takes its steps in the order the main lane needs them: the constant
+    # residuals' programs first, each terminal collection before the labels that read it.
+    order = Lanes(plan, needs, side, lambda i: 0, lambda i: 0)._side_order
+    term2, term1 = (plan.index(["collect-terminals", "--phase", str(k)]) for k in (2, 1))
+    assert order[:5] == [pre[0], term2, pre[1], term1, pre[2]]

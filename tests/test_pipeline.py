@@ -387,6 +387,51 @@ def test_backward(run_dir):
     assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("manifest.json")} == stamps
 
 
+def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch):
+    """`train-residual --compile-only` (what `frx reproduce --overlap` runs beside train-base,
+    before any base or predictor exists) builds the very programs the stage itself trains with:
+    the same lowered modules, so the same persistent-cache entries. From the start banks alone,
+    writing nothing in the run directory."""
+    from frx.rl import ppo
+
+    class Captured(Exception):
+        pass
+
+    seen: dict[str, list[str]] = {}
+    real = ppo.SplitUpdate.__call__
+
+    def spy(self, ts, opt, critic_only):
+        rolled = jax.eval_shape(self.collect, ts, critic_only)
+        seen[who] = [self.collect.lower(ts, critic_only).as_text(),
+                     self.improve.lower(ts, opt, rolled, critic_only).as_text()]
+        if who == "stage":
+            raise Captured
+        return real(self, ts, opt, critic_only)
+
+    monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
+    banks_only = tmp_path / "banks_only"
+    banks_only.mkdir()
+    shutil.copytree(run_dir / "demos", banks_only / "demos")
+    (banks_only / "demos" / "demos.npz").unlink()  # the dataset: --compile-only must not need it
+    before = sorted(p.relative_to(banks_only) for p in banks_only.rglob("*"))
+    who = "compile-only"
+    _frx("train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={banks_only}")
+    assert sorted(p.relative_to(banks_only) for p in banks_only.rglob("*")) == before
+    # The stage itself, with the trained base and the boundary-2 predictor test_backward made.
+    stage_dir = tmp_path / "stage"
+    shutil.copytree(run_dir, stage_dir)
+    who = "stage"
+    with pytest.raises(Captured), contextlib.redirect_stderr(io.StringIO()):
+        run_cli(["train-residual", "--phase", "2", "reward=foresight", "--force", "scale=smoke",
+                 f"run_dir={stage_dir}"])
+    assert len(seen) == 2 and len(seen["stage"][0]) > 10_000
+    assert seen["compile-only"][0] == seen["stage"][0]  # the rollout program
+    assert seen["compile-only"][1] == seen["stage"][1]  # the learning program
+    # An output already up to date: nothing to compile.
+    r = _frx("train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={run_dir}")
+    assert "every output is up to date; nothing to compile" in r.stdout
+
+
 def test_evaluate(run_dir, tmp_path):
     r = _frx("evaluate", f"run_dir={run_dir}")
     m = json.loads((run_dir / "eval" / "metrics.json").read_text())

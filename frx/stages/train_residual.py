@@ -88,12 +88,8 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     padded = runs + [runs[0]] * max(0, program_groups - G)
     P = len(padded)
     names = ", ".join(str(r.phase + 1) for r in runs)
-    policy, ctx = group_context(task, padded, flow, bank_size, seed, shaping)
-    net = residual_net(**net_sizes)
-    phase_tasks = tuple(task.for_phase(r.phase) for r in padded) if contacts == "phase" else None
-    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, P, phase_tasks, compact_share)
-    ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * P), env, net, ppo_cfg, ctx, groups=P)
-    opt = jax.vmap(tx.init)(ts.params)
+    net, env, update, tx, ts, opt = _prepare(task, padded, flow, ppo_cfg, alpha, seed, net_sizes, bank_size,
+                                             shaping, contacts, compact_share)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
     rows = [list(rr) for rr, _, _ in resumed]
     prior_s = max(p for _, _, p in resumed)
@@ -188,10 +184,29 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     return out
 
 
+def _prepare(task: WrenchTask, padded: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, alpha: float, seed: int,
+             net_sizes: dict, bank_size: int, shaping, contacts: str, compact_share: float):
+    """(net, env, update, optimizer, fresh training state, its optimiser state) of one
+    program over the `padded` runs, as `run` and `precompile` both build it."""
+    P = len(padded)
+    policy, ctx = group_context(task, padded, flow, bank_size, seed, shaping)
+    net = residual_net(**net_sizes)
+    phase_tasks = tuple(task.for_phase(r.phase) for r in padded) if contacts == "phase" else None
+    env, update, tx = _programs(task, policy, net, ppo_cfg, alpha, shaping, P, phase_tasks, compact_share)
+    ts = ppo.init(jp.stack([jax.random.PRNGKey(seed)] * P), env, net, ppo_cfg, ctx, groups=P)
+    return net, env, update, tx, ts, jax.vmap(tx.init)(ts.params)
+
+
 def group_context(task: WrenchTask, runs: list[PhaseRun], flow, bank_size: int, seed: int,
                   shaping=None) -> tuple[Any, ResidualContext]:
-    """(base policy, the runs' contexts stacked into one) for the grouped residual env."""
-    loaded = [load_policy(task, flow, r.base_dir) for r in runs]
+    """(base policy, the runs' contexts stacked into one) for the grouped residual env. A run
+    without a `base_dir` (`precompile`) gets zeros of a base's variables: the same shapes, so
+    the same programs."""
+    from frx.stages.train_base import make_policy, variables_like
+
+    zeros = lambda tree: jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), tree)  # noqa: E731
+    loaded = [load_policy(task, flow, r.base_dir) if r.base_dir is not None
+              else (make_policy(flow), zeros(variables_like(task, flow))) for r in runs]
     ctx = stack_contexts([ResidualContext(
         params, wrist_trunk_params(params),
         {k: jp.asarray(v) for k, v in fixed_size_bank(r.bank, bank_size, seed).items()},
@@ -259,6 +274,39 @@ def _resume(ckpt: Path, fingerprint: str) -> tuple[list, int, float]:
         print(f"train-residual: {ckpt} was written by an older frx (another layout); starting afresh")
         return [], 0, 0.0
     return [list(r) for r in meta["rows"]], len(meta["rows"]), float(meta["wall_s"])
+
+
+def precompile(jobs: list) -> None:
+    """`frx train-residual --compile-only` (frx.pipeline): the program `stage(jobs)` would
+    train with, built as `run` builds it (the same groups and padding) from the start banks and
+    stand-ins for the rest (zero base variables, a zero predictor: both are inputs of the
+    program, not part of it), and one warm-up iteration and the joint stage's optimiser reset
+    run, so everything the first iteration compiles is in the persistent compilation cache.
+    Reads the start banks only and writes nothing but that cache."""
+    from frx import build
+    from frx.pipeline import bank, need
+    from frx.sim import state_io
+    from frx.stages import fit_predictor
+
+    cfg, r = jobs[0].cfg, jobs[0].cfg.residual
+    for job in jobs:
+        need(job.path(bank(job.k)), job.run_dir)
+    net_p = build.predictor(cfg)
+    like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+    zeros = jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), like)
+    runs = [PhaseRun(job.k - 1, None, state_io.load(job.path(bank(job.k))), None, zeros, False)
+            for job in jobs]
+    groups = int(r.program_groups)
+    runs = runs[:groups] if groups else runs  # more runs train in turns of one such program
+    padded = runs + [runs[0]] * max(0, groups - len(runs))
+    ppo_cfg = build.ppo_config(cfg)
+    _, _, update, tx, ts, opt = _prepare(
+        jobs[0].task, padded, build.flow_config(cfg), ppo_cfg, float(r.alpha), int(cfg.seed),
+        build.net_sizes(cfg), int(r.bank_size), fit_predictor.shaping(net_p), str(cfg.contacts),
+        float(cfg.compact_share))
+    ts, opt = place(ts, opt, ppo_cfg.num_envs)
+    ts, opt, _ = update(ts, opt, True)
+    jax.block_until_ready(jax.vmap(tx.init)(ts.params))
 
 
 def stage(jobs: list) -> list[dict]:
