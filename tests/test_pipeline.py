@@ -387,26 +387,26 @@ def test_backward(run_dir):
     assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("manifest.json")} == stamps
 
 
-def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch):
+@pytest.mark.parametrize("contacts", ["full", "phase"])
+def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch, contacts):
     """`train-residual --compile-only` (what `frx reproduce --overlap` runs beside train-base,
     before any base or predictor exists) builds the very programs the stage itself trains with:
     the same lowered modules, so the same persistent-cache entries. From the start banks alone,
-    writing nothing in the run directory."""
+    writing nothing in the run directory. Both contact models (paper scale trains each phase on
+    its own: one program per phase); the modules are compared as lowered, before compiling."""
     from frx.rl import ppo
 
     class Captured(Exception):
         pass
 
     seen: dict[str, list[str]] = {}
-    real = ppo.SplitUpdate.__call__
+    now = {}
 
     def spy(self, ts, opt, critic_only):
         rolled = jax.eval_shape(self.collect, ts, critic_only)
-        seen[who] = [self.collect.lower(ts, critic_only).as_text(),
+        seen[now["who"]] = [self.collect.lower(ts, critic_only).as_text(),
                      self.improve.lower(ts, opt, rolled, critic_only).as_text()]
-        if who == "stage":
-            raise Captured
-        return real(self, ts, opt, critic_only)
+        raise Captured
 
     monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
     banks_only = tmp_path / "banks_only"
@@ -414,16 +414,15 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
     shutil.copytree(run_dir / "demos", banks_only / "demos")
     (banks_only / "demos" / "demos.npz").unlink()  # the dataset: --compile-only must not need it
     before = sorted(p.relative_to(banks_only) for p in banks_only.rglob("*"))
-    who = "compile-only"
-    _frx("train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={banks_only}")
-    assert sorted(p.relative_to(banks_only) for p in banks_only.rglob("*")) == before
-    # The stage itself, with the trained base and the boundary-2 predictor test_backward made.
+    # The stage itself: the trained base and the boundary-2 predictor test_backward made.
     stage_dir = tmp_path / "stage"
     shutil.copytree(run_dir, stage_dir)
-    who = "stage"
-    with pytest.raises(Captured), contextlib.redirect_stderr(io.StringIO()):
-        run_cli(["train-residual", "--phase", "2", "reward=foresight", "--force", "scale=smoke",
-                 f"run_dir={stage_dir}"])
+    for now["who"], extra, d in (("compile-only", ["--compile-only"], banks_only),
+                                 ("stage", ["--force"], stage_dir)):
+        with pytest.raises(Captured), contextlib.redirect_stdout(io.StringIO()):
+            run_cli(["train-residual", "--phase", "2", "reward=foresight", *extra, "scale=smoke",
+                     f"contacts={contacts}", f"run_dir={d}"])
+    assert sorted(p.relative_to(banks_only) for p in banks_only.rglob("*")) == before
     assert len(seen) == 2 and len(seen["stage"][0]) > 10_000
     assert seen["compile-only"][0] == seen["stage"][0]  # the rollout program
     assert seen["compile-only"][1] == seen["stage"][1]  # the learning program
@@ -547,12 +546,16 @@ def test_publish_base_records_the_rows_with_where_they_were_measured(run_dir, tm
     (timed / "time_base_metrics.json").write_text(json.dumps(
         {"wall_time_s": 101.0, "wall_time_total_s": 123.4, "render_s": 9.0, "policies": {}}))
     (abl / "ablation.md").write_text("| variant | grasp |\n")
-    s2 = base_report.write(run_dir, tmp_path / "base2", timing_dir=timed, ablation_dir=abl)
+    s2 = base_report.write(run_dir, tmp_path / "base2", timing_dir=timed, ablation_dir=abl,
+                           ablation_where="NVIDIA H200, commit abc1234")
     t = s2["train_base_timing"]
     assert t["wall_time_s"] == 123.4 and t["device"] == "NVIDIA H200"
     md2 = (tmp_path / "base2" / "README.md").read_text()
     assert "`frx train-base` 123 s on NVIDIA H200 (commit abc1234)" in md2
     assert (tmp_path / "base2" / "ablation.md").read_text() == "| variant | grasp |\n"
+    assert s2["ablation_measured"] == "NVIDIA H200, commit abc1234"
+    assert "[ablation.md](ablation.md). Measured on NVIDIA H200, commit abc1234." in \
+        (tmp_path / "base2" / "README.md").read_text()
     bare = tmp_path / "bare"
     shutil.copytree(run_dir / "base", bare / "base")
     with pytest.raises(errors.Refused, match="eval/metrics.json is missing"):

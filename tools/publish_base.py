@@ -1,7 +1,8 @@
 """Write a run's base record to results/base/ (issue 16): eval/metrics.json with device, commit
 and command, each policy's recipe and the train-base time, the ablation table, a README.
     python tools/publish_base.py RUN_DIR [OUT_DIR=results/base] [--command "frx evaluate ..."]
-        [--timing .device/res] [--ablation .device/res/ablate_scratch]"""
+        [--timing .device/res] [--ablation .device/res/ablate_scratch]
+        [--ablation-where "card, commit, command"]"""
 
 import argparse
 import sys
@@ -21,9 +22,11 @@ if __name__ == "__main__":
                     "(gpu_session's time-base step, in its res/): train-base's wall time")
     ap.add_argument("--ablation", type=Path, help="a folder with ablation.{md,json} (default: "
                     "RUN_DIR/ablate_base; gpu_session's ablate-scratch brings one as res/ablate_scratch)")
+    ap.add_argument("--ablation-where", help="where the ablation was measured (card, commit, command), "
+                    "when it was not in RUN_DIR")
     a = ap.parse_args()
     try:
-        s = base_report.write(a.run_dir, a.out_dir, a.command, a.timing, a.ablation)
+        s = base_report.write(a.run_dir, a.out_dir, a.command, a.timing, a.ablation, a.ablation_where)
     except errors.Refused as e:
         sys.exit(f"publish_base: error: {e}")
     rows = s["success"].get("base_chained", {})

@@ -69,11 +69,14 @@ def timing(timing_dir: Path) -> dict:
 
 
 def write(run_dir: Path, out_dir: Path, command: str | None = None, timing_dir: Path | None = None,
-          ablation_dir: Path | None = None) -> dict:
+          ablation_dir: Path | None = None, ablation_where: str | None = None) -> dict:
     """results/base/: metrics.json, README.md, and ablation.{md,json} when the run has them (or
-    `ablation_dir` does). `timing_dir`: train-base's time from a timing re-run (`timing`)."""
+    `ablation_dir` does; `ablation_where`: where that was measured, when not in this run: the
+    card, commit and command). `timing_dir`: train-base's time from a timing re-run (`timing`)."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     s = summarize(run_dir, command)
+    if ablation_where:
+        s["ablation_measured"] = ablation_where
     if timing_dir is not None:
         s["train_base_timing"] = timing(timing_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -119,7 +122,9 @@ def write(run_dir: Path, out_dir: Path, command: str | None = None, timing_dir: 
         for f in ("ablation.md", "ablation.json"):
             if (ablation / f).exists():
                 shutil.copyfile(ablation / f, out_dir / f)
-        lines += ["", "Recipe ablation (`frx ablate-base`, training side): [ablation.md](ablation.md)."]
+        where = f" Measured on {ablation_where}." if ablation_where else ""
+        lines += ["", "Recipe ablation (`frx ablate-base`, training side): "
+                  "[ablation.md](ablation.md)." + where]
     else:
         lines += ["", "No recipe ablation in this run (`frx ablate-base` did not run)."]
     manifest.write_text_atomic(out_dir / "README.md", "\n".join(lines) + "\n")
