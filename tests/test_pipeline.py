@@ -403,9 +403,9 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
     now = {}
 
     def spy(self, ts, opt, critic_only):
-        rolled = jax.eval_shape(self.collect, ts, critic_only)
-        seen[now["who"]] = [self.collect.lower(ts, critic_only).as_text(),
-                     self.improve.lower(ts, opt, rolled, critic_only).as_text()]
+        collect = self.collect.lower(ts, critic_only)
+        rolled = jax.tree.map(lambda o: jax.ShapeDtypeStruct(o.shape, o.dtype), collect.out_info)
+        seen[now["who"]] = [collect.as_text(), self.improve.lower(ts, opt, rolled, critic_only).as_text()]
         raise Captured
 
     monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
