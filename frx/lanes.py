@@ -19,13 +19,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-PENDING, RUNNING, DONE, FAILED = "pending", "running", "done", "failed"
+PENDING, RUNNING, DONE, FAILED, DROPPED = "pending", "running", "done", "failed", "dropped"
 
 
 @dataclass
 class Lanes:
     """`run_main(i)` / `run_side(i)` run step i (in this process / beside it) and return its
-    exit code; `stop_side()` ends the side step in flight (called once the main lane failed)."""
+    exit code; `stop_side()` ends the side step in flight (called once the main lane failed).
+    `optional`: side steps that only make others faster (`--compile-only`): one the main lane
+    reaches before the side lane has started it is dropped, not run."""
 
     plan: list[list[str]]
     needs: list[set[int]]
@@ -33,6 +35,7 @@ class Lanes:
     run_main: Callable[[int], int]
     run_side: Callable[[int], int]
     stop_side: Callable[[], None] = lambda: None
+    optional: set[int] = field(default_factory=set)
     on_event: Callable[[str, int, float, int, str], None] = lambda what, i, s, rc, lane: None
     state: dict[int, str] = field(default_factory=dict)
     times: list[tuple[int, float, str]] = field(default_factory=list)  # (step, seconds, lane)
@@ -40,7 +43,7 @@ class Lanes:
     def __post_init__(self):
         self.state = {i: PENDING for i in range(len(self.plan))}
         self._cond = threading.Condition()
-        self._abort = self._side_done = False
+        self._abort = False
         # The side lane takes its steps in the order the main lane will need them.
         first_use = {i: min([j for j, n in enumerate(self.needs) if i in n and j not in self.side],
                             default=len(self.plan)) for i in self.side}
@@ -70,24 +73,25 @@ class Lanes:
         return 0
 
     def _ensure(self, i: int) -> int:
-        """Step i done, by the main lane (its needs first) unless the side lane has it."""
+        """Step i done, by the main lane (its needs first) unless the side lane has it in
+        flight: a side step not yet started when the main lane needs it is run here (or
+        dropped, if optional) rather than waited for."""
         for j in sorted(self.needs[i]):
             rc = self._ensure(j)
             if rc:
                 return rc
         with self._cond:
-            while self.state[i] == RUNNING or (self.state[i] == PENDING and i in self.side
-                                               and not self._side_given_up(i)):
+            while self.state[i] == RUNNING:
                 self._cond.wait(0.5)
-            if self.state[i] == DONE:
+            if self.state[i] in (DONE, DROPPED):
                 return 0
-            self.state[i] = RUNNING  # pending for the main lane, or failed beside: run it here
+            if i in self.optional:  # not started beside (or failed there): the stage compiles alone
+                self.state[i] = DROPPED
+                self._cond.notify_all()
+                self.on_event("dropped", i, 0.0, 0, "main")
+                return 0
+            self.state[i] = RUNNING  # pending, or failed beside: run it here
         return self._run(i, self.run_main, "main")
-
-    def _side_given_up(self, i: int) -> bool:
-        """Whether the side lane will not run step i: a step it needs failed (the main lane
-        runs both), or the lane has ended."""
-        return self._side_done or any(self.state[j] == FAILED for j in self.needs[i])
 
     def _run(self, i: int, fn: Callable[[int], int], lane: str) -> int:
         self.on_event("start", i, 0.0, 0, lane)
@@ -112,7 +116,8 @@ class Lanes:
                                 and not any(self.state[j] == FAILED for j in self.needs[i])]
                         if not todo:
                             return
-                        ready = [i for i in todo if all(self.state[j] == DONE for j in self.needs[i])]
+                        ready = [i for i in todo
+                                 if all(self.state[j] in (DONE, DROPPED) for j in self.needs[i])]
                         if ready:
                             i = ready[0]
                             self.state[i] = RUNNING
@@ -121,5 +126,4 @@ class Lanes:
                 self._run(i, self.run_side, "side")
         finally:
             with self._cond:
-                self._side_done = True
                 self._cond.notify_all()

@@ -621,6 +621,8 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
                 p.kill()
 
     def event(what: str, i: int, s: float, rc: int, lane: str) -> None:
+        if what == "dropped":
+            _say(f"{tag(i)} frx {' '.join(plan[i])}: not started beside in time; the stage compiles its own")
         if what != "end" or lane != "side":
             return
         if rc == 0:
@@ -629,7 +631,8 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
             _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} failed (exit {rc}; see "
                  f"{side_log}); the main lane runs it again where it is needed")
 
-    lanes = Lanes(plan, needs, side, main_step, side_step, stop_side, event)
+    optional = {i for i in side if "--compile-only" in plan[i]}
+    lanes = Lanes(plan, needs, side, main_step, side_step, stop_side, optional, event)
     rc = lanes.run()
     times = [(" ".join(plan[i]), s) for i, s, _ in lanes.times]
     if rc != 0:

@@ -39,7 +39,7 @@ def test_the_reproduce_plans_dependencies_follow_the_artifacts_each_stage_reads(
     assert all(j < i for i, n in enumerate(needs) for j in n)
 
 
-def _fake_lanes(plan, needs, side, seconds, fail_side=(), fail_main=()):
+def _fake_lanes(plan, needs, side, seconds, fail_side=(), fail_main=(), optional=()):
     """Lanes whose steps sleep `seconds[i]` and record when they ran and where."""
     log, lock, stopped = [], threading.Lock(), threading.Event()
     runs = {}
@@ -59,7 +59,7 @@ def _fake_lanes(plan, needs, side, seconds, fail_side=(), fail_main=()):
             return 1 if (lane, i) in fails else 0
         return run
 
-    lanes = Lanes(plan, needs, side, step("main"), step("side"), stopped.set)
+    lanes = Lanes(plan, needs, side, step("main"), step("side"), stopped.set, set(optional))
     return lanes, log, runs
 
 
@@ -124,8 +124,14 @@ def test_a_failed_side_process_is_reported_and_the_main_lane_runs_it(tmp_path, c
     ran = []
     log = tmp_path / "logs" / "side.log"
     over = ["scale=smoke", f"run_dir={tmp_path / 'absent'}"]
-    rc, times = pipeline.run_plan("reproduce", plan, "wrench", over, False, False, False,
-                                  lambda cmd: ran.append(cmd[:3]) or 0, needs=needs, side_log=log)
+
+    def run_one(cmd):  # train-base takes a second: the side lane has its step in flight by then
+        ran.append(cmd[:3])
+        time.sleep(1.0 if cmd[0] == "train-base" else 0.0)
+        return 0
+
+    rc, times = pipeline.run_plan("reproduce", plan, "wrench", over, False, False, False, run_one,
+                                  needs=needs, side_log=log)
     assert rc == 0
     assert ran[0] == ["collect-demos", "--config", "wrench"]
     assert ["collect-terminals", "--phase", "2"] in ran
@@ -183,3 +189,21 @@ def test_with_overlap_every_residual_run_is_compiled_beside_train_base_before_it
     order = Lanes(plan, needs, side, lambda i: 0, lambda i: 0)._side_order
     term2, term1 = (plan.index(["collect-terminals", "--phase", str(k)]) for k in (2, 1))
     assert order[:5] == [pre[0], term2, pre[1], term1, pre[2]]
+
+
+def test_the_main_lane_runs_a_side_step_it_needs_before_the_side_lane_starts_it():
+    """Side lane busy with a long step: a step the main lane needs now is run by the main lane
+    at once (not waited for), and an optional one (a compile-only) not yet started is dropped."""
+    plan = [["demos"], ["long"], ["base"], ["terminals"], ["compile"], ["labels"], ["report"]]
+    needs = [set(), {0}, {0}, {2}, {2}, {3, 4}, {1, 5}]
+    side = {1, 3, 4}
+    seconds = [0.01, 1.5, 0.3, 0.01, 0.01, 0.01, 0.01]  # base takes long enough for "long" to start
+    lanes, log, runs = _fake_lanes(plan, needs, side, seconds, optional={4})
+    t0 = time.monotonic()
+    assert lanes.run() == 0
+    where = {i: lane for i, lane, *_ in log}
+    assert where == {0: "main", 1: "side", 2: "main", 3: "main", 5: "main", 6: "main"}
+    assert lanes.state[4] == "dropped" and 4 not in runs
+    labels_end = next(e for i, _, _, e in log if i == 5)
+    assert labels_end - t0 < 1.0  # did not wait for the side lane's long step
+    assert time.monotonic() - t0 < 1.5 + 1.0

@@ -387,13 +387,13 @@ def test_backward(run_dir):
     assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("manifest.json")} == stamps
 
 
-@pytest.mark.parametrize("contacts", ["full", "phase"])
-def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch, contacts):
+def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch):
     """`train-residual --compile-only` (what `frx reproduce --overlap` runs beside train-base,
     before any base or predictor exists) builds the very programs the stage itself trains with:
     the same lowered modules, so the same persistent-cache entries. From the start banks alone,
-    writing nothing in the run directory. Both contact models (paper scale trains each phase on
-    its own: one program per phase); the modules are compared as lowered, before compiling."""
+    writing nothing in the run directory. With each phase on its own contact model, as paper
+    scale trains (one program per phase: a stand-in of the wrong phase would show; the smoke
+    preset's full model shares one); the modules are compared as lowered, before compiling."""
     from frx.rl import ppo
 
     class Captured(Exception):
@@ -421,7 +421,7 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
                                  ("stage", ["--force"], stage_dir)):
         with pytest.raises(Captured), contextlib.redirect_stdout(io.StringIO()):
             run_cli(["train-residual", "--phase", "2", "reward=foresight", *extra, "scale=smoke",
-                     f"contacts={contacts}", f"run_dir={d}"])
+                     "contacts=phase", f"run_dir={d}"])
     assert sorted(p.relative_to(banks_only) for p in banks_only.rglob("*")) == before
     assert len(seen) == 2 and len(seen["stage"][0]) > 10_000
     assert seen["compile-only"][0] == seen["stage"][0]  # the rollout program
