@@ -27,8 +27,9 @@ FORCE = typer.Option(False, "--force", help="redo the stage even if its outputs 
 PLAN = typer.Option(False, "--plan", help="print the stages, run nothing")
 ISOLATE = typer.Option(False, "--isolate", help="run each stage in its own process")
 OVERLAP = typer.Option(None, "--overlap/--no-overlap", show_default="on where a GPU is present",
-                       help="run the stages off the critical path (the base's terminal states, the first "
-                            "evaluation) in their own processes beside the others")
+                       help="run the stages off the critical path (the residual programs' compiles, the "
+                            "base's terminal states, every evaluation but the last) in processes of their "
+                            "own beside the others")
 
 
 def _setup(config: str, overrides: list[str], debug: bool):
