@@ -173,13 +173,13 @@ def _plan(name: str, plan, ctx: typer.Context, config: str, debug: bool, plan_on
 
 
 def _share_the_gpu() -> None:
-    """This process's GPU memory taken as needed (as the side lane's, `pipeline.side_env`), not
-    75 % of the card at start, so the two lanes' processes fit on one card. XLA reads it once,
-    when JAX starts its backends: a process that has already computed keeps what it took."""
+    """This process's GPU memory as the side lane's (`pipeline.SHARED_GPU_ENV`). XLA reads it
+    once, when JAX starts its backends: a process that has already computed keeps what it took."""
     from jax._src import xla_bridge
 
     if not xla_bridge.backends_are_initialized():
-        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+        for k, v in pipeline.SHARED_GPU_ENV.items():
+            os.environ.setdefault(k, v)
 
 
 @app.command("backward", context_settings=_EXTRA)

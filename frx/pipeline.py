@@ -522,6 +522,11 @@ def _say(line: str) -> None:
     sys.stdout.flush()
 
 
+def _stopped(name: str, plan: list[list[str]], i: int, rc: int) -> None:
+    print(f"frx: error: {name} stopped at stage {i + 1} (`frx {' '.join(plan[i])}`, exit {rc}); "
+          f"fix it and re-run {name}: finished stages are skipped", file=sys.stderr)
+
+
 def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str], debug: bool,
              plan_only: bool, isolate: bool, run_one: Callable[[list[str]], int],
              clock=None, needs: list[set[int]] | None = None, side_log: Path | None = None,
@@ -566,19 +571,22 @@ def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str]
             rc = main_step(i)
             times.append((" ".join(plan[i]), time.time() - t))
             if rc != 0:
-                print(f"frx: error: {name} stopped at stage {i + 1} (`frx {' '.join(plan[i])}`, exit {rc}); "
-                      f"fix it and re-run {name}: finished stages are skipped", file=sys.stderr)
+                _stopped(name, plan, i, rc)
                 return rc, times
         return 0, times
     return _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
 
 
+# Both lanes' processes take GPU memory as needed, not 75 % of the card at start (XLA's
+# default), so they fit on one card together.
+SHARED_GPU_ENV = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+
+
 def side_env() -> dict[str, str]:
-    """A side-lane process's environment: GPU memory taken as needed, not 75 % of the card at
-    start (XLA's default), so it and the main lane's process fit on one card together."""
+    """A side-lane process's environment."""
     import os
 
-    return {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    return {**os.environ, **SHARED_GPU_ENV}
 
 
 def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log):
@@ -637,8 +645,7 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
     times = [(" ".join(plan[i]), s) for i, s, _ in lanes.times]
     if rc != 0:
         i = next(i for i, _, lane in reversed(lanes.times) if lane == "main")
-        print(f"frx: error: {name} stopped at stage {i + 1} (`frx {' '.join(plan[i])}`, exit {rc}); "
-              f"fix it and re-run {name}: finished stages are skipped", file=sys.stderr)
+        _stopped(name, plan, i, rc)
     return rc, times
 
 

@@ -85,7 +85,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
         return [out[i] for i in range(len(runs))]
     done = at[0]
     G = len(runs)  # the runs' groups come first; the program's others (P - G) are padding
-    padded = runs + [runs[0]] * max(0, program_groups - G)
+    padded = _padded(runs, program_groups)
     P = len(padded)
     names = ", ".join(str(r.phase + 1) for r in runs)
     net, env, update, tx, ts, opt = _prepare(task, padded, flow, ppo_cfg, alpha, seed, net_sizes, bank_size,
@@ -184,6 +184,16 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     return out
 
 
+def _zeros(tree):
+    """Zeros of a tree of arrays' (or of shape structs') shapes and dtypes."""
+    return jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), tree)
+
+
+def _padded(runs: list[PhaseRun], program_groups: int) -> list[PhaseRun]:
+    """The runs as one program holds them: padded with copies of the first to `program_groups`."""
+    return runs + [runs[0]] * max(0, program_groups - len(runs))
+
+
 def _prepare(task: WrenchTask, padded: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, alpha: float, seed: int,
              net_sizes: dict, bank_size: int, shaping, contacts: str, compact_share: float):
     """(net, env, update, optimizer, fresh training state, its optimiser state) of one
@@ -204,9 +214,8 @@ def group_context(task: WrenchTask, runs: list[PhaseRun], flow, bank_size: int, 
     the same programs."""
     from frx.stages.train_base import make_policy, variables_like
 
-    zeros = lambda tree: jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), tree)  # noqa: E731
     loaded = [load_policy(task, flow, r.base_dir) if r.base_dir is not None
-              else (make_policy(flow), zeros(variables_like(task, flow))) for r in runs]
+              else (make_policy(flow), _zeros(variables_like(task, flow))) for r in runs]
     ctx = stack_contexts([ResidualContext(
         params, wrist_trunk_params(params),
         {k: jp.asarray(v) for k, v in fixed_size_bank(r.bank, bank_size, seed).items()},
@@ -293,12 +302,10 @@ def precompile(jobs: list) -> None:
         need(job.path(bank(job.k)), job.run_dir)
     net_p = build.predictor(cfg)
     like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-    zeros = jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), like)
-    runs = [PhaseRun(job.k - 1, None, state_io.load(job.path(bank(job.k))), None, zeros, False)
+    runs = [PhaseRun(job.k - 1, None, state_io.load(job.path(bank(job.k))), None, _zeros(like), False)
             for job in jobs]
     groups = int(r.program_groups)
-    runs = runs[:groups] if groups else runs  # more runs train in turns of one such program
-    padded = runs + [runs[0]] * max(0, groups - len(runs))
+    padded = _padded(runs[:groups] if groups else runs, groups)  # more runs train in turns of it
     ppo_cfg = build.ppo_config(cfg)
     _, _, update, tx, ts, opt = _prepare(
         jobs[0].task, padded, build.flow_config(cfg), ppo_cfg, float(r.alpha), int(cfg.seed),
@@ -330,7 +337,7 @@ def stage(jobs: list) -> list[dict]:
 
             shutil.rmtree(job.out / "ckpt", ignore_errors=True)
         shaping_params = (fit_predictor.load(job.run_dir, job.k, like) if foresight else
-                          jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), like))
+                          _zeros(like))
         runs.append(PhaseRun(job.k - 1, job.path(f"base/phase_{job.k}"), state_io.load(job.path(bank(job.k))),
                              job.out, shaping_params, foresight))
     r = cfg.residual
