@@ -195,3 +195,78 @@ def bounds(task: WrenchTask, batch: int, steps: int) -> list[dict]:
 
 def contacts_per_env(task: WrenchTask) -> int:
     return task.contact_slots
+
+
+def profile_residual(cfg, task: WrenchTask, spec: str, reps: int = 2) -> dict:
+    """Where train-residual's iteration spends its device time, by named scope (frx.profiling):
+    the program `frx train-residual` builds (train_residual.prepare: the same groups, contact
+    models, compact share and predictor hook), from the expert's phase starts (as
+    measure_policy_loop) and stand-ins for the frozen parts (zero base variables and predictor:
+    inputs of the program, so the cost is the trained one's). `spec`: the reward, "c" (constant)
+    or "f" (foresight), then the phases of the groups, e.g. "c123" (reproduce's three constant
+    residuals in one program) or "f2" (boundary 2's foresight residual alone)."""
+    from frx import build, profiling
+    from frx.sim import state_io
+    from frx.stages import fit_predictor
+    from frx.stages import train_residual as tr
+
+    if len(spec) < 2 or spec[0] not in "cf" or any(c not in "123" for c in spec[1:]):
+        raise ValueError(f"bench.profile entry {spec!r}: c or f, then phases 1-3 (e.g. c123, f2)")
+    phases = [int(c) - 1 for c in spec[1:]]
+    ppo_cfg = build.ppo_config(cfg)
+    n = ppo_cfg.num_envs
+    starts = {0: task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))}
+    if max(phases):
+        starts.update({k: st for k, (st, _) in phase_starts(task, n, max(phases)).items()})
+    net_p = build.predictor(cfg)
+    like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
+    runs = [tr.PhaseRun(k, None, state_io.to_arrays(starts[k]), None, tr.zeros_like_tree(like),
+                        spec[0] == "f") for k in phases]
+    _, _, update, _, ts, opt = tr.prepare(
+        task, runs, build.flow_config(cfg), ppo_cfg, float(cfg.residual.alpha), int(cfg.seed),
+        build.net_sizes(cfg), int(cfg.residual.bank_size), fit_predictor.shaping(net_p),
+        str(cfg.contacts), float(cfg.compact_share))
+    ts, opt = tr.place(ts, opt, n)
+    t0 = time.perf_counter()
+    collect = update.collect.lower(ts, False).compile()
+    rolled = collect(ts, False)
+    improve = update.improve.lower(ts, opt, rolled, False).compile()
+    compile_s = time.perf_counter() - t0
+    steps = len(phases) * n * ppo_cfg.rollout_len
+    rollout = profiling.profile(collect, (ts, False), reps)
+    learn = profiling.profile(improve, (ts, opt, rolled, False), reps)
+    return {"spec": spec, "groups": len(phases), "num_envs": n, "env_steps": steps,
+            "contacts": str(cfg.contacts), "compact_share": float(cfg.compact_share),
+            "compile_s": compile_s, "rollout": rollout, "learn": learn,
+            "env_steps_per_s": steps / rollout["wall_s"], "device": str(jax.devices()[0])}
+
+
+def profile_rollout(cfg, task: WrenchTask, use_residual: bool = True, reps: int = 2) -> dict:
+    """Where the rollout program of evaluate, collect-terminals and label-rollouts spends its
+    device time, by named scope: `frx evaluate`'s program (evaluate.make_rollout, the same
+    compact share) at E x S envs over the full task from resets, chained bases (stand-ins of
+    zeros: the cost is the trained ones') with residuals (`use_residual`) or without. The
+    stand-ins never finish an episode, so the rollout runs every step of the horizon."""
+    from frx import build, profiling
+    from frx.stages import methods
+    from frx.stages.evaluate import make_rollout
+    from frx.stages.train_base import make_policy, variables_like
+    from frx.stages.train_residual import zeros_like_tree
+
+    flow = build.flow_config(cfg)
+    policy, net = make_policy(flow), build.residual_net(cfg)
+    base = zeros_like_tree(variables_like(task, flow))
+    method = methods.chained([base] * 3, (methods.zero_residual(task, net),) * 3 if use_residual else None,
+                             task, net)
+    n = int(cfg.eval.episodes) * int(cfg.eval.seeds)
+    rollout = make_rollout(task, policy, net, float(cfg.residual.alpha), n, float(cfg.compact_share))
+    start = task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))
+    key = jax.random.PRNGKey(1)
+    t0 = time.perf_counter()
+    compiled = rollout.lower(method, start, key).compile()
+    compile_s = time.perf_counter() - t0
+    steps = n * sum(task.config.horizons)
+    r = profiling.profile(compiled, (method, start, key), reps)
+    return {"spec": "eval" if use_residual else "eval_base", "num_envs": n, "env_steps": steps,
+            "compact_share": float(cfg.compact_share), "compile_s": compile_s, "rollout": r,
+            "env_steps_per_s": steps / r["wall_s"], "device": str(jax.devices()[0])}

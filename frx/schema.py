@@ -91,6 +91,11 @@ class Bench:
     policy_groups: int = num(1, gt=0, le=16, doc="phase runs of policy_batch envs stepped together")
     phases: bool = False  # also each phase's training env (its own contact pairs: GRASP, INSERT+ROTATE)
     phase_baselines: bool = False  # ... and the full model from those phases' starts (like for like)
+    # Each entry, a program profiled by named scope (frx.profiling): train-residual's, "c123" =
+    # reproduce's three constant residuals in one program, "f2" = a foresight one alone
+    # (frx.bench.profile_residual); "eval" / "eval_base" = evaluate's rollout with residuals /
+    # bases alone (also collect-terminals' and label-rollouts'; frx.bench.profile_rollout).
+    profile: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -405,7 +405,10 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
     def spy(self, ts, opt, critic_only):
         collect = self.collect.lower(ts, critic_only)
         rolled = jax.tree.map(lambda o: jax.ShapeDtypeStruct(o.shape, o.dtype), collect.out_info)
-        seen[now["who"]] = [collect.as_text(), self.improve.lower(ts, opt, rolled, critic_only).as_text()]
+        improve = self.improve.lower(ts, opt, rolled, critic_only)
+        seen[now["who"]] = [collect.as_text(), improve.as_text()]
+        if now["who"] == "stage":  # the op names frx.profiling charges device time to
+            seen["scopes"] = [collect.as_text(debug_info=True), improve.as_text(debug_info=True)]
         raise Captured
 
     monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
@@ -423,7 +426,12 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
             run_cli(["train-residual", "--phase", "2", "reward=foresight", *extra, "scale=smoke",
                      "contacts=phase", f"run_dir={d}"])
     assert sorted(p.relative_to(banks_only) for p in banks_only.rglob("*")) == before
-    assert len(seen) == 2 and len(seen["stage"][0]) > 10_000
+    assert len(seen) == 3 and len(seen["stage"][0]) > 10_000
+    rollout, learning = seen.pop("scopes")
+    for scope in ("env_step", "physics", "render", "base_policy", "wrist_features", "restart",
+                  "reward", "residual_policy", "gae"):
+        assert f"/{scope}/" in rollout or f"({scope})" in rollout, scope
+    assert "/learn/" in learning
     assert seen["compile-only"][0] == seen["stage"][0]  # the rollout program
     assert seen["compile-only"][1] == seen["stage"][1]  # the learning program
     # An output already up to date: nothing to compile.

@@ -4,7 +4,7 @@
 # its limit still brings back what finished). Steps already done in this machine's run dir (a
 # warm machine keeps the ignored .device/ folder between calls) are skipped.
 #   FRX_COMMIT=$(git rev-parse HEAD) bash tools/gpu_session.sh bench demos base res1 res2 res3 eval
-# Steps: bench (4096 envs + bounds), bench-train (train-base step: conv vs matmul form), bench-phases (full vs per-phase contact models), phase-parity
+# Steps: bench (4096 envs + bounds), profile (device time by named scope: PROFILE=c123,eval), bench-train (train-base step: conv vs matmul form), bench-phases (full vs per-phase contact models), phase-parity
 # (expert per-phase success, full vs phase models, MJX), bench-sizes, bench-dense, demos (paper-scale
 # expert demos = the expert success measurement), base, time-base (demos + base in a scratch run dir: train-base's
 # wall time), ablate-scratch (the recipe ablation there), ablate (base-recipe variants), base-rows (the
@@ -141,7 +141,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
 step() {
   local name=$1; shift
-  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|phase-parity|determinism*|time-base|ablate-scratch|expert-ls*|solver-time) ;;
+  if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|profile|phase-parity|determinism*|time-base|ablate-scratch|expert-ls*|solver-time) ;;
     *) echo "== $name: not run (seed incomplete)"; return 0 ;; esac; fi
   if [ -f "$RUN/.done-$name" ]; then echo "== $name: done earlier, skipped"; return 0; fi
   local left=$(( DEADLINE - ($(date +%s) - START) ))
@@ -194,6 +194,11 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     # PHASE_ARGS=bench.phase_baselines=true adds the full model from the INSERT starts (2 more).
     bench-phases) step bench-phases "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[${PHASE_BATCH:-4096}]" \
              bench.bounds_batch=0 bench.phases=true ${PHASE_ARGS:-} --json "$DEV/res/bench_phases.json" ;;
+    # profile: where train-residual's grouped program (c123, as res123 and reproduce run it) and
+    # evaluate's rollout (eval; also collect-terminals' and label-rollouts') spend device time,
+    # by named scope (frx.profiling): PROFILE lists the programs (default c123,eval; ~2 compiles).
+    profile) step profile "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" bench.bounds_batch=0 \
+             "bench.profile=[${PROFILE:-c123,eval}]" --json "$DEV/res/profile.json" ;;
     # phase-parity: the expert's per-phase success in MJX from the same starts, full vs phase model
     # (PARITY_ENVS envs, default 2048; 4 programs).
     phase-parity) step phase-parity python3 tools/phase_contacts_mjx.py "${PARITY_ENVS:-2048}" 0 \

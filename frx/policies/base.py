@@ -69,17 +69,18 @@ def act(policy: BasePolicy, params: Any, obs: Any, phase: jax.Array, state: Chun
     evaluation do not re-plan. `sample` (default `per_row(policy.sample_chunk)`) takes (params,
     obs rows, keys rows) and may be vmapped over leading group axes ([G, B] envs with per-group
     params and keys): the bookkeeping is elementwise over any leading axes."""
-    sample = sample or per_row(policy.sample_chunk)
-    need = (state.index >= policy.horizon) | (phase != state.phase)
-    if live is not None:
-        need = need & live
-    observe = obs if callable(obs) else (lambda idx: compact.gather(obs, idx))
-    keys = row_keys(key, need.shape)
-    cap = need.shape[-1] if capacity is None else capacity
-    chunk = compact.update_rows(need, cap, state.chunk,
-                                lambda idx: sample(params, observe(idx), compact.gather(keys, idx)))
-    index = jp.where(need, 0, state.index)
-    # A finished env that no longer re-plans repeats its chunk's last action.
-    at = jp.minimum(index, policy.horizon - 1)
-    action = jp.take_along_axis(chunk, at[..., None, None], axis=-2)[..., 0, :]
-    return action, ChunkState(chunk, index + 1, phase)
+    with jax.named_scope("base_policy"):  # frx.profiling's name for this work
+        sample = sample or per_row(policy.sample_chunk)
+        need = (state.index >= policy.horizon) | (phase != state.phase)
+        if live is not None:
+            need = need & live
+        observe = obs if callable(obs) else (lambda idx: compact.gather(obs, idx))
+        keys = row_keys(key, need.shape)
+        cap = need.shape[-1] if capacity is None else capacity
+        chunk = compact.update_rows(need, cap, state.chunk,
+                                    lambda idx: sample(params, observe(idx), compact.gather(keys, idx)))
+        index = jp.where(need, 0, state.index)
+        # A finished env that no longer re-plans repeats its chunk's last action.
+        at = jp.minimum(index, policy.horizon - 1)
+        action = jp.take_along_axis(chunk, at[..., None, None], axis=-2)[..., 0, :]
+        return action, ChunkState(chunk, index + 1, phase)

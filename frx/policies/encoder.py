@@ -122,4 +122,5 @@ def wrist_trunk_params(base_params) -> dict:
 
 
 def frozen_wrist_features(trunk_params, wrist: jax.Array) -> jax.Array:
-    return jax.lax.stop_gradient(ConvTrunk().apply(trunk_params, wrist))
+    with jax.named_scope("wrist_features"):  # frx.profiling's name for this work
+        return jax.lax.stop_gradient(ConvTrunk().apply(trunk_params, wrist))

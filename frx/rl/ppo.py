@@ -202,13 +202,15 @@ def _grouped_parts(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.Gradien
 
     def policy_step(critic_only, ts: TrainState, _):
         key, k_act, k_env = _split(ts.key, 3)
-        mean, log_std, value, carry = apply(ts.params, ts.carry, ts.obs, ts.start)
-        mean, log_std, value = mean[:, 0], log_std[:, 0], value[:, 0]
-        noise = jax.vmap(lambda k, m: jax.random.normal(k, m.shape))(k_act, mean)
-        action = mean + jp.exp(log_std) * noise
-        action = jp.where(critic_only, jp.zeros_like(action), action)
-        logp = gaussian_logp(action, mean, log_std)
-        env_state, obs, reward, done, *counts = env.step(ts.env_state, action, k_env)
+        with jax.named_scope("residual_policy"):  # frx.profiling's names for this work and the env's
+            mean, log_std, value, carry = apply(ts.params, ts.carry, ts.obs, ts.start)
+            mean, log_std, value = mean[:, 0], log_std[:, 0], value[:, 0]
+            noise = jax.vmap(lambda k, m: jax.random.normal(k, m.shape))(k_act, mean)
+            action = mean + jp.exp(log_std) * noise
+            action = jp.where(critic_only, jp.zeros_like(action), action)
+            logp = gaussian_logp(action, mean, log_std)
+        with jax.named_scope("env_step"):
+            env_state, obs, reward, done, *counts = env.step(ts.env_state, action, k_env)
         ep_ret = ts.ep_return + reward
         tr = Transition(ts.obs, ts.start, action, logp, value, reward, done)
         stats = (done, jp.where(done, ep_ret, 0.0),
@@ -237,8 +239,9 @@ def _grouped_parts(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.Gradien
             return (params, opt_state), info
 
         key, k_ep = jax.random.split(key)
-        (params, opt_state), info = jax.lax.scan(epoch, (params, opt_state),
-                                                 jax.random.split(k_ep, cfg.epochs))
+        with jax.named_scope("learn"):  # frx.profiling's name for this work
+            (params, opt_state), info = jax.lax.scan(epoch, (params, opt_state),
+                                                     jax.random.split(k_ep, cfg.epochs))
         finite = jp.all(jp.stack([jp.all(jp.isfinite(x)) for x in jax.tree.leaves(params)]
                                  + [jp.all(jp.isfinite(v)) for v in info.values()]))
         return params, opt_state, key, {k: jp.mean(v) for k, v in info.items()}, finite
@@ -249,9 +252,10 @@ def _grouped_parts(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.Gradien
         critic_only = jp.asarray(critic_only)
         ts, (traj, stats) = jax.lax.scan(
             lambda t, x: policy_step(critic_only, t, x), ts, None, length=cfg.rollout_len)
-        _, _, last_value, _ = apply(ts.params, ts.carry, ts.obs, ts.start)
-        # GAE is elementwise over envs: [T, G, B] at once.
-        adv, ret = gae(traj.reward, traj.value, traj.done, last_value[:, 0], cfg.gamma, cfg.lam)
+        with jax.named_scope("gae"):
+            _, _, last_value, _ = apply(ts.params, ts.carry, ts.obs, ts.start)
+            # GAE is elementwise over envs: [T, G, B] at once.
+            adv, ret = gae(traj.reward, traj.value, traj.done, last_value[:, 0], cfg.gamma, cfg.lam)
         return ts, traj, adv, ret, stats
 
     def improve(ts_in: TrainState, opt_state, rolled, critic_only) -> tuple[TrainState, Any, dict]:

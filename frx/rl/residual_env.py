@@ -219,14 +219,17 @@ def make_env(task: WrenchTask, policy: base_lib.BasePolicy, num_envs: int, alpha
         k_s, k_b = split2(keys)
         action = s.base_action + alpha * residual
         nxt = physics(s.task, action)
-        beta = terminal_reward(nxt.success & ~s.task.done, shaping_g, s.ctx.shaping_params,
-                               lambda idx: {v: view(compact.gather(nxt, idx), v) for v in ("third", "wrist")},
-                               s.ctx.use_shaping, capacity=cap)
+        with jax.named_scope("reward"):  # frx.profiling's names for this work and the next
+            terminal_views = lambda idx: {v: view(compact.gather(nxt, idx), v)  # noqa: E731
+                                          for v in ("third", "wrist")}
+            beta = terminal_reward(nxt.success & ~s.task.done, shaping_g, s.ctx.shaping_params,
+                                   terminal_views, s.ctx.use_shaping, capacity=cap)
         done = nxt.done
         # Drawing starts costs a reset and a forward per env: only for the envs that ended.
         start_keys = base_lib.row_keys(k_s, (G, B))
-        es = compact.update_rows(done, cap, nxt, lambda idx: starts(
-            s.ctx.bank, s.ctx.phase, compact.gather(start_keys, idx)))
+        with jax.named_scope("restart"):
+            es = compact.update_rows(done, cap, nxt, lambda idx: starts(
+                s.ctx.bank, s.ctx.phase, compact.gather(start_keys, idx)))
         # A restarted env gets a fresh chunk (the phase check alone would miss GRASP -> GRASP).
         chunk = s.chunk._replace(index=jp.where(done, policy.horizon, s.chunk.index))
         obs, base_action, chunk = observe(s.ctx, es, chunk, k_b)

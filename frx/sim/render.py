@@ -150,6 +150,10 @@ class Renderer:
 
     def render(self, data, geom_size: jax.Array, cam_id: int) -> tuple[jax.Array, jax.Array]:
         """RGB uint8 [H, W, 3] and depth float32 [H, W] for one env and one camera."""
+        with jax.named_scope("render"):  # frx.profiling's name for this work
+            return self._render(data, geom_size, cam_id)
+
+    def _render(self, data, geom_size: jax.Array, cam_id: int) -> tuple[jax.Array, jax.Array]:
         c = self.config
         origin = data.cam_xpos[cam_id]
         rot = data.cam_xmat[cam_id].reshape(3, 3)

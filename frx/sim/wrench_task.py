@@ -592,10 +592,11 @@ class BatchedTask:
         # recovery after the step: a step never changes the key, variant, count or final phase
         # that `recover` keeps, so this equals recovering before and after (one copy of the
         # reset in the program instead of two: a third of the compile time on a CPU).
-        bad_in = state.diverged | ~finite_state(state)
-        out = jax.vmap(self.task.step)(state, action)
-        out = out.replace(diverged=out.diverged | bad_in)
-        return jax.lax.cond(jp.any(out.diverged), jax.vmap(self.task.recover), lambda s: s, out)
+        with jax.named_scope("physics"):  # frx.profiling's name for this work
+            bad_in = state.diverged | ~finite_state(state)
+            out = jax.vmap(self.task.step)(state, action)
+            out = out.replace(diverged=out.diverged | bad_in)
+            return jax.lax.cond(jp.any(out.diverged), jax.vmap(self.task.recover), lambda s: s, out)
 
 
 def finite_state(state: EnvState) -> jax.Array:

@@ -68,6 +68,23 @@ def stage(job) -> dict:
               f"group(s) x {r['batch']} envs, contacts={r['contacts']}, compact_share={r['compact_share']}: "
               f"{r['steps_per_s']:.0f} "
               f"steps/s (compile {r['compile_s']:.1f} s)")
+    for spec in b.profile:
+        from frx import profiling
+        from frx.bench import profile_residual, profile_rollout
+
+        if str(spec) in ("eval", "eval_base"):
+            r = profile_rollout(job.cfg, task, use_residual=str(spec) == "eval")
+            print(f"evaluate's rollout ({spec}): {r['num_envs']} envs, every step of the horizon, "
+                  f"{r['env_steps_per_s']:.0f} env-steps/s (compile {r['compile_s']:.1f} s)")
+        else:
+            r = profile_residual(job.cfg, task, str(spec))
+            print(f"train-residual {spec}: {r['groups']} group(s) x {r['num_envs']} envs, contacts="
+                  f"{r['contacts']}, {r['env_steps_per_s']:.0f} env-steps/s in the rollout "
+                  f"(compile {r['compile_s']:.1f} s)")
+        result.setdefault("profile", []).append(r)
+        print(profiling.table(r["rollout"], "  rollout", per=r["env_steps"], unit="env-step"))
+        if "learn" in r:
+            print(profiling.table(r["learn"], "  learning", per=r["env_steps"], unit="env-step"))
     if b.scaling_per_device:
         from frx.bench import scaling
 

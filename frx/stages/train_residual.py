@@ -88,7 +88,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     padded = _padded(runs, program_groups)
     P = len(padded)
     names = ", ".join(str(r.phase + 1) for r in runs)
-    net, env, update, tx, ts, opt = _prepare(task, padded, flow, ppo_cfg, alpha, seed, net_sizes, bank_size,
+    net, env, update, tx, ts, opt = prepare(task, padded, flow, ppo_cfg, alpha, seed, net_sizes, bank_size,
                                              shaping, contacts, compact_share)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
     rows = [list(rr) for rr, _, _ in resumed]
@@ -184,7 +184,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     return out
 
 
-def _zeros(tree):
+def zeros_like_tree(tree):
     """Zeros of a tree of arrays' (or of shape structs') shapes and dtypes."""
     return jax.tree.map(lambda x: jp.zeros(x.shape, x.dtype), tree)
 
@@ -194,7 +194,7 @@ def _padded(runs: list[PhaseRun], program_groups: int) -> list[PhaseRun]:
     return runs + [runs[0]] * max(0, program_groups - len(runs))
 
 
-def _prepare(task: WrenchTask, padded: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, alpha: float, seed: int,
+def prepare(task: WrenchTask, padded: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, alpha: float, seed: int,
              net_sizes: dict, bank_size: int, shaping, contacts: str, compact_share: float):
     """(net, env, update, optimizer, fresh training state, its optimiser state) of one
     program over the `padded` runs, as `run` and `precompile` both build it."""
@@ -215,7 +215,7 @@ def group_context(task: WrenchTask, runs: list[PhaseRun], flow, bank_size: int, 
     from frx.stages.train_base import make_policy, variables_like
 
     loaded = [load_policy(task, flow, r.base_dir) if r.base_dir is not None
-              else (make_policy(flow), _zeros(variables_like(task, flow))) for r in runs]
+              else (make_policy(flow), zeros_like_tree(variables_like(task, flow))) for r in runs]
     ctx = stack_contexts([ResidualContext(
         params, wrist_trunk_params(params),
         {k: jp.asarray(v) for k, v in fixed_size_bank(r.bank, bank_size, seed).items()},
@@ -302,12 +302,13 @@ def precompile(jobs: list) -> None:
         need(job.path(bank(job.k)), job.run_dir)
     net_p = build.predictor(cfg)
     like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-    runs = [PhaseRun(job.k - 1, None, state_io.load(job.path(bank(job.k))), None, _zeros(like), False)
+    runs = [PhaseRun(job.k - 1, None, state_io.load(job.path(bank(job.k))), None, zeros_like_tree(like),
+                     False)
             for job in jobs]
     groups = int(r.program_groups)
     padded = _padded(runs[:groups] if groups else runs, groups)  # more runs train in turns of it
     ppo_cfg = build.ppo_config(cfg)
-    _, _, update, tx, ts, opt = _prepare(
+    _, _, update, tx, ts, opt = prepare(
         jobs[0].task, padded, build.flow_config(cfg), ppo_cfg, float(r.alpha), int(cfg.seed),
         build.net_sizes(cfg), int(r.bank_size), fit_predictor.shaping(net_p), str(cfg.contacts),
         float(cfg.compact_share))
@@ -337,7 +338,7 @@ def stage(jobs: list) -> list[dict]:
 
             shutil.rmtree(job.out / "ckpt", ignore_errors=True)
         shaping_params = (fit_predictor.load(job.run_dir, job.k, like) if foresight else
-                          _zeros(like))
+                          zeros_like_tree(like))
         runs.append(PhaseRun(job.k - 1, job.path(f"base/phase_{job.k}"), state_io.load(job.path(bank(job.k))),
                              job.out, shaping_params, foresight))
     r = cfg.residual
