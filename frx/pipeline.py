@@ -507,10 +507,52 @@ def _precompile(stage: Stage, jobs: list[Job]) -> None:
     if all(fresh(j) for j in jobs):
         print(f"{stage.name} --compile-only: every output is up to date; nothing to compile")
         return
+    stamp = precompiled_stamp(stage, jobs)
+    if stamp is not None and stamp.exists():
+        print(f"{stage.name} --compile-only: already compiled into this machine's compilation cache "
+              f"({stamp.name}); nothing to do")
+        return
     fresh_staging_caches()
     t = time.time()
     stage.function("precompile")(jobs)
+    if stamp is not None:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(f"{stage.name} {' '.join(str(j.k) for j in jobs)} {jobs[0].run_dir}\n")
     print(f"{stage.name} --compile-only: its programs compiled and run once in {time.time() - t:.1f}s")
+
+
+def _source_hash() -> str:
+    """The frx package's source, hashed: a program built from other code is another program."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def precompiled_stamp(stage: Stage, jobs: list[Job]) -> Path | None:
+    """Where `--compile-only` marks its programs as compiled into the persistent compilation
+    cache (None where that cache is off): a folder inside the cache itself, keyed by everything
+    that shapes them (each job's whole config, run dir included, this frx's source, the JAX
+    version and the device). A resumed `frx reproduce` (every call of a run cut into 10-minute
+    calls) then skips the compile-only steps its earlier calls ran (60-70 s each on an H100 beside
+    the main lane, session 39). tools/gpu_session.sh ships only the cache's entries (`*-cache`),
+    so another machine seeded with them builds its programs again."""
+    import hashlib
+
+    import jax
+
+    from frx import config
+
+    cache = getattr(jax.config, "jax_compilation_cache_dir", None)
+    if not cache:
+        return None
+    h = hashlib.sha256()
+    for part in [stage.name, _source_hash(), jax.__version__, jax.devices()[0].device_kind,
+                 *(f"{j.k}\n{j.run_dir.resolve()}\n{config.to_yaml(j.cfg)}" for j in jobs)]:
+        h.update(part.encode() + b"\0")
+    return Path(cache) / "frx-precompiled" / h.hexdigest()[:24]
 
 
 # ---- running a plan of stages -------------------------------------------------------------------

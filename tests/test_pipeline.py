@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import os
+import re
 import shutil
 import signal
 from pathlib import Path
@@ -311,6 +312,53 @@ def test_sigterm_stops_train_residual_after_the_iteration_with_its_checkpoint_sa
             assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (name, k)
 
 
+def test_runs_resumed_at_different_iterations_train_on_in_one_program(run_dir, tmp_path, monkeypatch):
+    """A call cut while the grouped runs saved their checkpoints leaves them at different
+    iterations (session 39: phase 3's save killed, phases 1-2 at iteration 10). They resume in
+    the one three-group program, each from its own iteration with its own warm-up flag (not one
+    program per iteration count: a recompile of minutes each on the GPU), and each ends bit for
+    bit as its uninterrupted run."""
+    from frx.stages import train_residual
+
+    grouped = ["train-residual", "--phase", "1,2,3", "reward=constant", "residual.checkpoint_every=1"]
+    ref = upstream_copy(run_dir, tmp_path / "ref")
+    _frx(*grouped, "residual.iters=3", f"run_dir={ref}")
+    run = upstream_copy(run_dir, tmp_path / "cut")
+    _frx(*grouped, "residual.iters=1", f"run_dir={run}")  # every run at iteration 2 of 4
+    out = run / "residual" / "constant"
+    shutil.rmtree(out / "phase_3")  # its checkpoint lost: phase 3 starts again at 0
+    real = train_residual._programs
+    flags = []
+
+    def spied(*a):
+        env, update, tx = real(*a)
+
+        def update_spied(ts, opt, critic_only):
+            flags.append(np.asarray(critic_only).tolist())
+            return update(ts, opt, critic_only)
+
+        return env, update_spied, tx
+
+    with monkeypatch.context() as m, contextlib.redirect_stdout(io.StringIO()) as log:
+        m.setattr(train_residual, "_programs", spied)
+        assert run_cli([*grouped, "residual.iters=3", f"run_dir={run}", "scale=smoke"]) == 0
+    assert "resuming at iteration 2 (phase 1), 2 (phase 2), 0 (phase 3) of 4" in log.getvalue()
+    # One program throughout: phase 3 in its warm-up while 1-2 learn, then phase 3 learning
+    # alone (1-2 finished, idling critic-only in the program, their results dropped).
+    assert flags == [[False, False, True], [False, False, False], [True, True, False],
+                     [True, True, False]], flags
+    for k in (1, 2, 3):
+        m = json.loads((out / f"phase_{k}" / "metrics.json").read_text())
+        assert m["resumed_at_iteration"] == (2 if k < 3 else None) and m["iterations"] == 3
+        assert len(list(csv.reader((out / f"phase_{k}" / "curve.csv").open()))) == 1 + 4
+        for name in ("ckpt", "params"):
+            a = _leaves(ref / "residual" / "constant" / f"phase_{k}" / name)
+            b = _leaves(out / f"phase_{k}" / name)
+            assert [key for key, _ in a] == [key for key, _ in b]
+            for (key, x), (_, y) in zip(a, b, strict=True):
+                assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), (k, name, key)
+
+
 def test_nan_physics_during_ppo_is_reset_counted_and_never_reaches_the_parameters(run_dir, tmp_path):
     run = upstream_copy(run_dir, tmp_path / "run")
     bank = run / "demos" / "start_insert.npz"
@@ -430,13 +478,18 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
     rollout, learning = seen.pop("scopes")
     for scope in ("env_step", "physics", "render", "base_policy", "wrist_features", "restart",
                   "reward", "residual_policy", "gae"):
-        assert f"/{scope}/" in rollout or f"({scope})" in rollout, scope
-    assert "/learn/" in learning
+        assert re.search(rf'[/"(]{scope}[/)"]', rollout), scope  # "env_step/physics/..." in a loop body
+    assert re.search(r'[/"(]learn[/)"]', learning)
     assert seen["compile-only"][0] == seen["stage"][0]  # the rollout program
     assert seen["compile-only"][1] == seen["stage"][1]  # the learning program
     # An output already up to date: nothing to compile.
     r = _frx("train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={run_dir}")
     assert "every output is up to date; nothing to compile" in r.stdout
+    # Once compiled into this compilation cache, a second --compile-only (the next call of a
+    # reproduce cut into 10-minute calls) has nothing to do; the stamp is keyed by the run dir.
+    plain = ["train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={banks_only}"]
+    assert "its programs compiled and run once" in _frx(*plain).stdout
+    assert "already compiled into this machine's compilation cache" in _frx(*plain).stdout
 
 
 def test_evaluate(run_dir, tmp_path):

@@ -90,6 +90,29 @@ export FRX_JAX_CACHE=$DEV/jaxcache JAX_COMPILATION_CACHE_DIR=$DEV/jaxcache
 # The encoders' convolution form a bench-train step chose for this run dir (unless set already).
 if [ -z "${FRX_CONV_IMPL:-}" ] && [ -f "$RUN/conv_impl.txt" ]; then export FRX_CONV_IMPL=$(cat "$RUN/conv_impl.txt"); fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$DEV/res/gpu.txt"
+# MPS=1: NVIDIA's Multi-Process Service, so the kernels of `frx reproduce --overlap`'s two lanes
+# (two processes) can run on the GPU at once instead of time-sliced: one PPO run at 512 envs
+# leaves most of the card idle (session 37: 14-17k env-steps/s alone vs 20.4k grouped). Opt-in
+# and unmeasured: the daemon is started only where its binary exists, a JAX probe must then run
+# under it within 90 s, and otherwise it is stopped again and the call goes on without it.
+if [ "${MPS:-0}" = 1 ] && [ -z "${CUDA_MPS_PIPE_DIRECTORY:-}" ]; then
+  if command -v nvidia-cuda-mps-control > /dev/null; then
+    export CUDA_MPS_PIPE_DIRECTORY=/tmp/frx-mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/frx-mps-log
+    mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+    # A warm machine keeps the daemon of its last call: started once.
+    if { pgrep -x nvidia-cuda-mps-control > /dev/null || nvidia-cuda-mps-control -d; } \
+        && PYTHONPATH=$DEV/site timeout 90 python3 -c \
+        "import jax, jax.numpy as jp; print(jax.devices()[0], float(jp.ones(4).sum()))" > "$DEV/res/mps.txt" 2>&1; then
+      echo "== MPS on: $(tail -1 "$DEV/res/mps.txt")"
+    else
+      echo "== MPS probe failed (res/mps.txt): going on without it"
+      echo quit | nvidia-cuda-mps-control > /dev/null 2>&1
+      unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+    fi
+  else
+    echo "== MPS=1 but no nvidia-cuda-mps-control on this machine: going on without it"
+  fi
+fi
 echo "${FRX_COMMIT:-unknown}" > "$DEV/res/commit.txt"
 frx() { python3 -m frx.cli "$@" 2>&1 | grep -v -i warp; }
 # Everything small a stage writes (metrics, curves, tables, plots), not checkpoints or banks.
@@ -148,11 +171,15 @@ step() {
   if [ "$left" -lt 30 ]; then echo "== $name: not started, $left s left"; return 1; fi
   echo "== $name (limit ${left}s)"
   local t0=$(date +%s)
-  # SIGTERM 10 s before the deadline: train-base / train-residual finish the iteration in flight
-  # and save its checkpoint (frx.stopping: ~5 s of PPO iteration + a few of writing at paper
-  # scale); whatever still runs at the deadline (a compile defers the signal) is killed then, so
-  # the pack after it starts no later than it did when SIGTERM came at the deadline.
-  timeout -k 10 $(( left - 10 )) "$@" 2>&1 | grep -v -i warp | tee "$DEV/res/$name.log" | tail -25
+  # SIGTERM 45 s before the deadline: train-base / train-residual finish the iteration in flight
+  # and save their checkpoints (frx.stopping). At paper scale that is ~5 s of PPO iteration and
+  # ~9 s for a process's first orbax save, ~2.5 s for each further one: 10 s was too little for
+  # res123's three (session 39: SIGKILL mid-save lost phase 3's checkpoint, and the three runs
+  # resumed apart). Whatever still runs 5 s before the deadline (a compile defers the signal) is
+  # killed then, so the pack after it starts before the deadline.
+  local soft=$(( left - 45 )); [ "$soft" -lt 15 ] && soft=15
+  local grace=$(( left - soft - 5 )); [ "$grace" -lt 5 ] && grace=5
+  timeout -k "$grace" "$soft" "$@" 2>&1 | grep -v -i warp | tee "$DEV/res/$name.log" | tail -25
   local rc=${PIPESTATUS[0]}
   local dt=$(( $(date +%s) - t0 ))
   printf '%s\t%s\t%s\n' "$name" "$dt" "$rc" >> "$DEV/res/times.tsv"

@@ -170,7 +170,9 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig, groups: int | None =
 
     `update(ts, opt_state, critic_only)`: in the critic-only warm-up the env executes the base
     action only (residual = 0), only the value loss is used and the actor is not updated. The
-    flag is traced, so warm-up and joint training share one compiled program.
+    flag is traced, so warm-up and joint training share one compiled program; grouped, it may be
+    one per group ([G] bool), so runs at different points of their schedules (resumed from
+    checkpoints of different iterations) still train in one program.
 
     Grouped (`groups` = G): G independent PPO runs (own parameters, optimiser state, keys and
     losses) in one program. The env is grouped: `reset(keys [G], ctx)`, `step(state, action
@@ -195,19 +197,24 @@ def make_update(env: Env, net: ActorCritic, cfg: PPOConfig, groups: int | None =
     return jax.jit(_grouped_update(env, net, cfg, tx)), tx
 
 
+def per_group(flag, groups: int) -> jax.Array:
+    """A bool flag, one for all groups or one per group, as [G]."""
+    return jp.broadcast_to(jp.asarray(flag, bool), (groups,))
+
+
 def _grouped_parts(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.GradientTransformation):
     """(collect, improve): an iteration's rollout (+ GAE) and its learning, which `update` runs
     in sequence."""
     apply = jax.vmap(lambda p, c, o, s: net.apply(p, c, jax.tree.map(lambda x: x[None], o), s[None]))
 
-    def policy_step(critic_only, ts: TrainState, _):
+    def policy_step(critic_only, ts: TrainState, _):  # critic_only: [G]
         key, k_act, k_env = _split(ts.key, 3)
         with jax.named_scope("residual_policy"):  # frx.profiling's names for this work and the env's
             mean, log_std, value, carry = apply(ts.params, ts.carry, ts.obs, ts.start)
             mean, log_std, value = mean[:, 0], log_std[:, 0], value[:, 0]
             noise = jax.vmap(lambda k, m: jax.random.normal(k, m.shape))(k_act, mean)
             action = mean + jp.exp(log_std) * noise
-            action = jp.where(critic_only, jp.zeros_like(action), action)
+            action = jp.where(critic_only[:, None, None], jp.zeros_like(action), action)
             logp = gaussian_logp(action, mean, log_std)
         with jax.named_scope("env_step"):
             env_state, obs, reward, done, *counts = env.step(ts.env_state, action, k_env)
@@ -249,7 +256,7 @@ def _grouped_parts(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.Gradien
     def collect(ts: TrainState, critic_only):
         """The rollout of the iteration from `ts`: (state after it, trajectory, advantages,
         returns, (dones, episode returns, counts))."""
-        critic_only = jp.asarray(critic_only)
+        critic_only = per_group(critic_only, ts.start.shape[0])
         ts, (traj, stats) = jax.lax.scan(
             lambda t, x: policy_step(critic_only, t, x), ts, None, length=cfg.rollout_len)
         with jax.named_scope("gae"):
@@ -260,9 +267,9 @@ def _grouped_parts(env: Env, net: ActorCritic, cfg: PPOConfig, tx: optax.Gradien
 
     def improve(ts_in: TrainState, opt_state, rolled, critic_only) -> tuple[TrainState, Any, dict]:
         """Epochs x minibatches on `collect(ts_in)`'s rollout."""
-        critic_only = jp.asarray(critic_only)
+        critic_only = per_group(critic_only, ts_in.start.shape[0])
         ts, traj, adv, ret, (dones, returns, counts) = rolled
-        params, opt_state, key, metrics, finite = jax.vmap(learn, in_axes=(0, 0, 1, 1, 1, 0, 0, None))(
+        params, opt_state, key, metrics, finite = jax.vmap(learn, in_axes=(0, 0, 1, 1, 1, 0, 0, 0))(
             ts.params, opt_state, traj, adv, ret, ts_in.carry, ts.key, critic_only)
         n_done = jp.sum(dones, axis=(0, 2))
         metrics.update(episodes=n_done, mean_return=jp.sum(returns, axis=(0, 2)) / jp.maximum(n_done, 1),

@@ -56,7 +56,8 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     envs the simulator steps as one batch (ppo.make_update's `groups`). Each run computes what
     it would alone (same keys, own optimiser and losses) and keeps its own curve, checkpoints,
     params and metrics in its `out_dir`, so a run resumes alone or in any group. Runs whose
-    checkpoints stand at different iterations train in separate groups, one after another.
+    checkpoints stand at different iterations still train together, each from its own (one
+    program whatever the checkpoints: the one `precompile` built).
     `contacts`: "phase" steps each run's physics on its phase model (only the contact pairs
     that phase can touch; `WrenchTask.for_phase`), "full" on the full model.
     `program_groups` > 0: the program always has that many groups (more runs train in turns of
@@ -72,18 +73,6 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     fps = [_fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, r.phase,
                         bool(r.use_shaping and shaping is not None), contacts) for r in runs]
     resumed = [_resume(r.out_dir / "ckpt", fp) for r, fp in zip(runs, fps, strict=True)]
-    at = sorted({d for _, d, _ in resumed})
-    if len(at) > 1:
-        out = {}
-        for d in at:
-            part = [i for i, (_, done, _) in enumerate(resumed) if done == d]
-            for i, m in zip(part, run(task, [runs[i] for i in part], flow, ppo_cfg, warmup_iters, iters,
-                                      alpha, seed, net_sizes, bank_size, shaping, checkpoint_every,
-                                      contacts, program_groups, compact_share),
-                            strict=True):
-                out[i] = m
-        return [out[i] for i in range(len(runs))]
-    done = at[0]
     G = len(runs)  # the runs' groups come first; the program's others (P - G) are padding
     padded = _padded(runs, program_groups)
     P = len(padded)
@@ -91,34 +80,47 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
     net, env, update, tx, ts, opt = prepare(task, padded, flow, ppo_cfg, alpha, seed, net_sizes, bank_size,
                                              shaping, contacts, compact_share)
     schedule = [("warmup", True)] * warmup_iters + [("joint", False)] * iters
+    total = len(schedule)
     rows = [list(rr) for rr, _, _ in resumed]
     prior_s = max(p for _, _, p in resumed)
-    if done:
-        states = [checkpoints.load_state(r.out_dir / "ckpt", _group(g, _without_ctx(ts, opt)))
+    # Each run goes on from its own checkpoint, in this one program even where they stand at
+    # different iterations (a call cut while saving them; one critic-only flag per group): the
+    # program --compile-only built, not one per iteration count (a recompile of minutes on the
+    # critical path, NOTES.md session 39). A run that finishes first idles in it, its results dropped.
+    at = [d for _, d, _ in resumed]
+    at += at[:1] * (P - G)  # the padding goes as run 0
+    if any(at):
+        fresh = [_group(g, _without_ctx(ts, opt)) for g in range(G)]
+        states = [checkpoints.load_state(r.out_dir / "ckpt", fresh[g]) if at[g] else fresh[g]
                   for g, r in enumerate(runs)]
-        saved, opt = stack_contexts(states + states[:1] * (P - G))  # the padding resumes as run 0
+        saved, opt = stack_contexts(states + states[:1] * (P - G))
         ts = saved._replace(env_state=saved.env_state._replace(ctx=ts.env_state.ctx))
-        print(f"train-residual phase {names}: resuming at iteration {done} of {len(schedule)}")
+        print(f"train-residual phase {names}: resuming at iteration {_per_run(at[:G], runs)} of {total}")
     ts, opt = place(ts, opt, ppo_cfg.num_envs)
     t0 = time.time() - prior_s
     for r, rr in zip(runs, rows, strict=True):
         (r.out_dir / "curve.csv").write_text(_CSV_HEADER + "".join(",".join(map(str, x)) + "\n" for x in rr))
-    tbs = [SummaryWriter(str(r.out_dir / "tb"), purge_step=done or None) for r in runs]
+    tbs = [SummaryWriter(str(r.out_dir / "tb"), purge_step=at[g] or None) for g, r in enumerate(runs)]
     nan_total = [float(sum(x[7] for x in rr if len(x) > 7)) for rr in rows]
     split_s = []  # (rollout, learning) seconds of each iteration after this invocation's first
-    bar = tqdm(range(done, len(schedule)), desc=f"train-residual phase {names}", unit="it",
-               initial=done, total=len(schedule))
+    first = min(at)
+    bar = tqdm(range(first, max(first, total)), desc=f"train-residual phase {names}", unit="it",
+               initial=first, total=total)
     with stopping.on_sigterm() as stop:
-        for k in bar:
-            stage, critic_only = schedule[k]
-            if k == warmup_iters:
-                opt = jax.vmap(tx.init)(ts.params)  # joint training starts with fresh Adam moments
+        for j, _ in enumerate(bar):
+            it = [a + j for a in at]  # each group's iteration
+            active = np.array([i < total for i in it])
+            critic_only = np.array([schedule[i][1] if i < total else True for i in it])
+            # Each run's joint stage starts with fresh Adam moments.
+            fresh_opt = np.array([i == warmup_iters for i in it]) & active
+            if fresh_opt.any():
+                opt = _where_groups(fresh_opt, jax.vmap(tx.init)(ts.params), opt)
             new_ts, new_opt, m = update(ts, opt, critic_only)
             seconds = getattr(update, "seconds", None)  # ppo.SplitUpdate's (a wrapper may hide it)
-            if seconds and k > done:  # this invocation's first iteration includes the compiles
+            if seconds and j > 0:  # this invocation's first iteration includes the compiles
                 split_s.append(seconds)
             m = {key: np.asarray(v, np.float64) for key, v in m.items()}
-            bad = [runs[g].phase + 1 for g in range(G) if not m["finite"][g]]
+            bad = [runs[g].phase + 1 for g in range(G) if active[g] and not m["finite"][g]]
             if bad:
                 kept = []
                 for r in runs:
@@ -129,11 +131,17 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                 for tb in tbs:
                     tb.close()
                 raise TrainingDiverged(
-                    f"train-residual phase {', '.join(map(str, bad))}: iteration {k} gave a non-finite "
+                    f"train-residual phase {', '.join(map(str, bad))}: iteration {max(it)} gave a non-finite "
                     f"loss or parameters; stopped before saving anything from it; {'; '.join(kept)}. "
                     f"Lower ppo.lr or residual.alpha and re-run")
-            ts, opt = new_ts, new_opt
+            if active.all():
+                ts, opt = new_ts, new_opt
+            else:  # a finished run keeps its final state
+                ts, opt = _where_groups(active, new_ts, ts), _where_groups(active, new_opt, opt)
             for g, r in enumerate(runs):
+                if not active[g]:
+                    continue
+                k, stage = it[g], schedule[it[g]][0]
                 mg = {key: float(v[g]) for key, v in m.items()}
                 nan_total[g] += mg.get("nan_resets", 0.0)
                 # Success rate: the finished episodes that succeeded (under the constant reward
@@ -147,21 +155,25 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                 for name in ("mean_return", "successes", "episodes", "v_loss", "approx_kl", "nan_resets"):
                     if name in mg:
                         tbs[g].add_scalar(f"{stage}/{name}", mg[name], k)
-            bar.set_postfix(stage=stage, success="/".join(f"{r[-1][2]:.3f}" for r in rows[:G]),
+            bar.set_postfix(stage=schedule[min(i for i in it if i < total)][0],
+                            success="/".join(f"{r[-1][2]:.3f}" if r else "-" for r in rows[:G]),
                             nan=int(sum(nan_total)),
                             **({"rollout_s": f"{seconds[0]:.2f}", "learn_s": f"{seconds[1]:.2f}"}
                                if seconds else {}))
-            last = k + 1 == len(schedule)
-            if (k + 1) % checkpoint_every == 0 or last or stop.requested:
-                for g, r in enumerate(runs):
+            last = all(i + 1 >= total for i in it)
+            for g, r in enumerate(runs):
+                due = (it[g] + 1) % checkpoint_every == 0 or it[g] + 1 == total or stop.requested
+                if active[g] and due:
                     checkpoints.save_state(r.out_dir / "ckpt", _group(g, _without_ctx(ts, opt)), meta={
                         "fingerprint": fps[g], "rows": rows[g], "wall_s": time.time() - t0,
                         "format": CKPT_FORMAT})
             if stop.requested and not last:
                 for tb in tbs:
                     tb.close()
-                raise Stopped(f"train-residual phase {names}: stopped by SIGTERM after iteration {k + 1} "
-                              f"of {len(schedule)}, its checkpoint saved; the same command resumes there")
+                now = [min(i + 1, total) for i in it[:G]]
+                raise Stopped(f"train-residual phase {names}: stopped by SIGTERM after iteration "
+                              f"{_per_run(now, runs)} of {total}, its checkpoint saved; the same command "
+                              f"resumes there")
     for tb in tbs:
         tb.close()
     out = []
@@ -174,7 +186,7 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                    "final_success": float(np.mean([x[2] for x in joint[-5:]])) if joint else None,
                    "final_return": float(np.mean([x[8] for x in joint[-5:] if len(x) > 8]))
                    if any(len(x) > 8 for x in joint[-5:]) else None,
-                   "wall_time_s": time.time() - t0, "resumed_at_iteration": done or None,
+                   "wall_time_s": time.time() - t0, "resumed_at_iteration": at[g] or None,
                    "nan_resets": int(nan_total[g]), "trained_with_phases": [x.phase + 1 for x in runs],
                    # medians over this invocation's iterations after its first (all G runs' time)
                    "rollout_s_per_iteration": float(np.median([a for a, _ in split_s])) if split_s else None,
@@ -182,6 +194,19 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
         (r.out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
         out.append(metrics)
     return out
+
+
+def _per_run(iterations: list[int], runs: list[PhaseRun]) -> str:
+    """"7" where every run stands at iteration 7, else "7 (phase 1), 3 (phase 3)"."""
+    if len(set(iterations)) == 1:
+        return str(iterations[0])
+    return ", ".join(f"{i} (phase {r.phase + 1})" for i, r in zip(iterations, runs, strict=True))
+
+
+@jax.jit
+def _where_groups(mask, new, old):
+    """Per group (the leading axis of every leaf), `new` where mask[g], else `old`."""
+    return jax.tree.map(lambda a, b: jp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
 def zeros_like_tree(tree):
@@ -313,8 +338,10 @@ def precompile(jobs: list) -> None:
         build.net_sizes(cfg), int(r.bank_size), fit_predictor.shaping(net_p), str(cfg.contacts),
         float(cfg.compact_share))
     ts, opt = place(ts, opt, ppo_cfg.num_envs)
-    ts, opt, _ = update(ts, opt, True)
-    jax.block_until_ready(jax.vmap(tx.init)(ts.params))
+    # One critic-only flag per group, as `run` passes them (a scalar would be another program).
+    ts, opt, _ = update(ts, opt, np.ones(len(padded), bool))
+    fresh = jax.vmap(tx.init)(ts.params)
+    jax.block_until_ready(_where_groups(np.ones(len(padded), bool), fresh, opt))
 
 
 def stage(jobs: list) -> list[dict]:
