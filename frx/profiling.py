@@ -113,9 +113,15 @@ def _stat(event, name: str):
     return None
 
 
-def device_op_times(xplane_path: str, module: str) -> dict[str, float]:
+def _op_name(name: str) -> str:
+    """An event's op as the module text names it ("%fusion.3 = f32[...] ..." -> "fusion.3")."""
+    return re.split(r"[\s=]", str(name).lstrip("%"), maxsplit=1)[0]
+
+
+def device_op_times(xplane_path: str, module: str, lines_seen: list | None = None) -> dict[str, float]:
     """{hlo op name: seconds} of `module`'s ops in a trace: a GPU's kernels (its "XLA Ops" line
-    where there is one), or the CPU backend's thunks (summed over threads: CPU time)."""
+    where there is one), or the CPU backend's thunks (summed over threads: CPU time).
+    `lines_seen` gets (plane, line, events) of every line read, to tell an empty result apart."""
     data = jax.profiler.ProfileData.from_file(xplane_path)
     device = [p for p in data.planes if p.name.startswith("/device:")]
     planes = device or [p for p in data.planes if p.name.startswith("/host:CPU")]
@@ -124,16 +130,19 @@ def device_op_times(xplane_path: str, module: str) -> dict[str, float]:
         lines = list(plane.lines)
         ops_lines = [ln for ln in lines if ln.name == "XLA Ops"]
         for line in ops_lines or lines:
-            for ev in line.events:
+            events = list(line.events)
+            if lines_seen is not None:
+                lines_seen.append((plane.name, line.name, len(events)))
+            for ev in events:
                 op = _stat(ev, "hlo_op")
                 if op is None and ops_lines:
                     op = ev.name
                 if op is None:
                     continue
                 mod = _stat(ev, "hlo_module")
-                if mod is not None and module and str(mod) != module:
+                if mod is not None and module and str(mod).split("(")[0] != module:
                     continue
-                out[str(op)] += ev.duration_ns * 1e-9
+                out[_op_name(op)] += ev.duration_ns * 1e-9
     return dict(out)
 
 
@@ -141,7 +150,8 @@ def profile(compiled: Any, args: Sequence, reps: int = 2,
             scopes: Sequence[str] = SCOPES) -> dict:
     """Run `compiled(*args)` `reps` times under the profiler (after one untraced run) and return
     {"wall_s": per run, "device_s": summed op time per run, "by_scope": {"a>b": seconds per
-    run}, "top_ops": the 15 costliest ops [(name, op_name, seconds per run)]}. Ops whose name the
+    run}, "top_ops": the 15 costliest ops [(name, op_name, seconds per run)], "trace_lines":
+    the trace's lines read [(plane, line, events)]}. Ops whose name the
     module text does not give (runtime copies) count as "(unnamed)"; ops outside every known
     scope as "(other)"."""
     text = compiled.as_text()
@@ -157,7 +167,8 @@ def profile(compiled: Any, args: Sequence, reps: int = 2,
         paths = glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)
         if not paths:
             raise RuntimeError("the profiler wrote no trace")
-        ops = {op: s for op, s in device_op_times(paths[-1], module).items() if op not in skip}
+        seen: list = []
+        ops = {op: s for op, s in device_op_times(paths[-1], module, seen).items() if op not in skip}
     by_scope: dict[str, float] = defaultdict(float)
     for op, s in ops.items():
         name = names.get(op) or names.get(op.replace("_", "."))
@@ -166,7 +177,8 @@ def profile(compiled: Any, args: Sequence, reps: int = 2,
     top = sorted(ops.items(), key=lambda kv: -kv[1])[:15]
     return {"wall_s": wall, "device_s": sum(ops.values()) / reps,
             "by_scope": dict(sorted(by_scope.items(), key=lambda kv: -kv[1])),
-            "top_ops": [(op, names.get(op, ""), s / reps) for op, s in top]}
+            "top_ops": [(op, names.get(op, ""), s / reps) for op, s in top],
+            "trace_lines": seen[:40]}
 
 
 def table(result: dict, title: str, per: float = 1.0, unit: str = "") -> str:
@@ -178,6 +190,8 @@ def table(result: dict, title: str, per: float = 1.0, unit: str = "") -> str:
     for k, s in result["by_scope"].items():
         rows.append(f"  {k:<44} {s:>9.4f} {100 * s / total:>6.1f}%"
                     + (f" {1e6 * s / per:>10.3f}" if unit else ""))
+    if not result["by_scope"]:
+        rows.append(f"  no op of the module in the trace; lines read: {result.get('trace_lines')}")
     return "\n".join(rows)
 
 

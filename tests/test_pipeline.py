@@ -487,6 +487,7 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
     assert "every output is up to date; nothing to compile" in r.stdout
     # Once compiled into this compilation cache, a second --compile-only (the next call of a
     # reproduce cut into 10-minute calls) has nothing to do; the stamp is keyed by the run dir.
+    monkeypatch.undo()  # the real SplitUpdate again
     plain = ["train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={banks_only}"]
     assert "its programs compiled and run once" in _frx(*plain).stdout
     assert "already compiled into this machine's compilation cache" in _frx(*plain).stdout

@@ -224,7 +224,9 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     # profile: where train-residual's grouped program (c123, as res123 and reproduce run it) and
     # evaluate's rollout (eval; also collect-terminals' and label-rollouts') spend device time,
     # by named scope (frx.profiling): PROFILE lists the programs (default c123,eval; ~2 compiles).
-    profile) step profile "${cli[@]}" bench scale=$SCALE "bench.batch_sizes=[]" bench.bounds_batch=0 \
+    # CUDA graphs off (XLA's command buffers), so the trace has each kernel as its own op.
+    profile) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" step profile "${cli[@]}" bench \
+             scale=$SCALE "bench.batch_sizes=[]" bench.bounds_batch=0 \
              "bench.profile=[${PROFILE:-c123,eval}]" --json "$DEV/res/profile.json" ;;
     # phase-parity: the expert's per-phase success in MJX from the same starts, full vs phase model
     # (PARITY_ENVS envs, default 2048; 4 programs).
