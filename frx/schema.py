@@ -95,7 +95,8 @@ class Bench:
     # reproduce's three constant residuals in one program, "f2" = a foresight one alone
     # (frx.bench.profile_residual); "eval" / "eval_base" = evaluate's rollout with residuals /
     # bases alone (also collect-terminals' and label-rollouts'; frx.bench.profile_rollout).
-    profile: list[str] = field(default_factory=list)
+    profile: list[str] = num([], allowed="a list of c|f then phases (c123, f2), eval, eval_base",
+                             doc="programs to profile by named scope")
 
 
 @dataclass

@@ -164,7 +164,8 @@ def test_grouped_update_equals_independent_runs():
     group, what G separate runs from the same keys compute: own optimiser, minibatches, losses."""
     update_g, ts_g, opt_g, update, singles, opts = _two_groups_and_two_runs()
     for critic_only in (True, False, False):
-        ts_g, opt_g, m_g = update_g(ts_g, opt_g, critic_only)
+        # One flag per group, as train-residual passes them (the program the next tests reuse).
+        ts_g, opt_g, m_g = update_g(ts_g, opt_g, np.full(2, critic_only))
         out = [update(ts, opt, critic_only) for ts, opt in zip(singles, opts, strict=True)]
         singles, opts = [o[0] for o in out], [o[1] for o in out]
         for g, (_, _, m) in enumerate(out):
@@ -206,7 +207,7 @@ def test_split_update_is_the_one_program_update_timed_in_two_parts():
     assert isinstance(split, ppo.SplitUpdate)
     ts_a = ts_b = ppo.init(keys, grouped_env, net, cfg, groups=2)
     opt_a = opt_b = jax.vmap(tx.init)(ts_a.params)
-    for critic_only in (True, False, False):
+    for critic_only in (np.full(2, True), np.full(2, False), np.full(2, False)):
         ts_a, opt_a, m_a = one(ts_a, opt_a, critic_only)
         ts_b, opt_b, m_b = split(ts_b, opt_b, critic_only)
         np.testing.assert_allclose(np.asarray(m_a["mean_return"]), np.asarray(m_b["mean_return"]), rtol=1e-6)
