@@ -99,8 +99,8 @@ def _command(stage: pipeline.Stage):
                         default=typer.Option(None, f"--{name}", help=help_)))
     if stage.precompile:
         params.append(P("compile_only", P.KEYWORD_ONLY, annotation=bool, default=typer.Option(
-            False, "--compile-only", help="set up this stage's programs on stand-in inputs (only the start "
-                                          "banks are read), run them once and stop: they are then in the "
+            False, "--compile-only", help="set up this stage's programs on stand-in inputs (nothing of the "
+                                          "run dir is read), run them once and stop: they are then in the "
                                           "compilation cache for the stage itself; writes no output")))
     command.__signature__ = inspect.Signature(params)
     command.__annotations__ = {p.name: p.annotation for p in params}

@@ -291,9 +291,10 @@ def reproduce_plan(n: int = K, grouped: bool = True, overlap: bool = False) -> l
     residual but the last: the foresight rows from phase k's oracle starts need only the
     residuals of phases k.. (evaluate keys each rate by those), so they are measured while
     the earlier phases train, and the last evaluation rolls out from GRASP alone. And every
-    residual run has a `--compile-only` step after the demos (its programs need only the start
-    banks' shapes), which the side lane runs while the bases train: ~1-2 minutes of compiling
-    per run that is then off the critical path."""
+    residual run has a `--compile-only` step after the demos (its programs need no input:
+    stand-ins of the same shapes), which the side lane runs from the start, while the demos are
+    collected and the bases train: ~1-5 minutes of compiling per run that is then off the
+    critical path."""
     constant = ([["train-residual", "--phase", ",".join(map(str, range(1, n + 1))), "reward=constant"]]
                 if grouped else [Node("train-residual", k, "constant").args() for k in range(1, n + 1)])
     backward = []
@@ -373,9 +374,9 @@ def plan_needs(plan: list[list[str]], cfg: Any) -> list[set[int]]:
     for j, args in enumerate(plan):
         stage, reads = STAGES[args[0]], set()
         what = (args[0], tuple(step_phases(args)), step_reward(args))
-        if "--compile-only" in args:  # reads the start banks only (stand-ins for the rest)
+        if "--compile-only" in args:  # reads nothing: stand-ins for every input
             compiled[what] = j
-            needs.append({made["demos"]} if "demos" in made else set())
+            needs.append(set())
             continue
         for k in step_phases(args):
             c = at_phase(cfg, k).copy()

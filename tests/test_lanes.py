@@ -181,7 +181,7 @@ def test_with_overlap_every_residual_run_is_compiled_beside_train_base_before_it
     pre = [i for i, a in enumerate(plan) if "--compile-only" in a]
     assert [plan[i][:-1] for i in pre] == [plan[i] for i in runs]  # one each, in training order
     base = plan.index(["train-base"])
-    assert all(i < base and needs[i] == {0} and i in side for i in pre)  # the start banks alone
+    assert all(i < base and needs[i] == set() and i in side for i in pre)  # no input: from the start
     assert all(p in needs[r] for p, r in zip(pre, runs, strict=True))
     assert pipeline.step_outputs(plan[pre[0]]) == []
     # The side lane takes its steps in the order the main lane needs them: the constant

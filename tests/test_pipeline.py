@@ -436,12 +436,13 @@ def test_backward(run_dir):
 
 
 def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch):
-    """`train-residual --compile-only` (what `frx reproduce --overlap` runs beside train-base,
-    before any base or predictor exists) builds the very programs the stage itself trains with:
-    the same lowered modules, so the same persistent-cache entries. From the start banks alone,
-    writing nothing in the run directory. With each phase on its own contact model, as paper
-    scale trains (one program per phase: a stand-in of the wrong phase would show; the smoke
-    preset's full model shares one); the modules are compared as lowered, before compiling."""
+    """`train-residual --compile-only` (what `frx reproduce --overlap` runs beside collect-demos
+    and train-base, before any bank, base or predictor exists) builds the very programs the
+    stage itself trains with: the same lowered modules, so the same persistent-cache entries.
+    From an empty run directory, writing nothing there. With each phase on its own contact
+    model, as paper scale trains (one program per phase: a stand-in of the wrong phase would
+    show; the smoke preset's full model shares one); the modules are compared as lowered,
+    before compiling."""
     from frx.rl import ppo
 
     class Captured(Exception):
@@ -460,20 +461,18 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
         raise Captured
 
     monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
-    banks_only = tmp_path / "banks_only"
-    banks_only.mkdir()
-    shutil.copytree(run_dir / "demos", banks_only / "demos")
-    (banks_only / "demos" / "demos.npz").unlink()  # the dataset: --compile-only must not need it
-    before = sorted(p.relative_to(banks_only) for p in banks_only.rglob("*"))
+    empty_dir = tmp_path / "empty"  # not even the start banks
+    empty_dir.mkdir()
+    before = sorted(p.relative_to(empty_dir) for p in empty_dir.rglob("*"))
     # The stage itself: the trained base and the boundary-2 predictor test_backward made.
     stage_dir = tmp_path / "stage"
     shutil.copytree(run_dir, stage_dir)
-    for now["who"], extra, d in (("compile-only", ["--compile-only"], banks_only),
+    for now["who"], extra, d in (("compile-only", ["--compile-only"], empty_dir),
                                  ("stage", ["--force"], stage_dir)):
         with pytest.raises(Captured), contextlib.redirect_stdout(io.StringIO()):
             run_cli(["train-residual", "--phase", "2", "reward=foresight", *extra, "scale=smoke",
                      "contacts=phase", f"run_dir={d}"])
-    assert sorted(p.relative_to(banks_only) for p in banks_only.rglob("*")) == before
+    assert sorted(p.relative_to(empty_dir) for p in empty_dir.rglob("*")) == before
     assert len(seen) == 3 and len(seen["stage"][0]) > 10_000
     rollout, learning = seen.pop("scopes")
     for scope in ("env_step", "physics", "render", "base_policy", "wrist_features", "restart",
@@ -488,7 +487,7 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
     # Once compiled into this compilation cache, a second --compile-only (the next call of a
     # reproduce cut into 10-minute calls) has nothing to do; the stamp is keyed by the run dir.
     monkeypatch.undo()  # the real SplitUpdate again
-    plain = ["train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={banks_only}"]
+    plain = ["train-residual", "--phase", "2", "reward=foresight", "--compile-only", f"run_dir={empty_dir}"]
     assert "its programs compiled and run once" in _frx(*plain).stdout
     assert "already compiled into this machine's compilation cache" in _frx(*plain).stdout
 

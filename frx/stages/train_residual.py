@@ -310,26 +310,31 @@ def _resume(ckpt: Path, fingerprint: str) -> tuple[list, int, float]:
     return [list(r) for r in meta["rows"]], len(meta["rows"]), float(meta["wall_s"])
 
 
+def stand_in_bank(task: WrenchTask, n: int = 8) -> dict[str, np.ndarray]:
+    """Start states with a bank's structure (state_io arrays of `n` resets), for a program
+    built before any bank exists."""
+    from frx.sim import state_io
+
+    return state_io.to_arrays(task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n)))
+
+
 def precompile(jobs: list) -> None:
     """`frx train-residual --compile-only` (frx.pipeline): the program `stage(jobs)` would
     train with, built as `run` builds it (the same groups and padding) from the start banks and
     stand-ins for the rest (zero base variables, a zero predictor: both are inputs of the
     program, not part of it), and one warm-up iteration and the joint stage's optimiser reset
     run, so everything the first iteration compiles is in the persistent compilation cache.
-    Reads the start banks only and writes nothing but that cache."""
+    Reads nothing of the run dir (the start banks too are inputs of the program: resets of the
+    banks' structure stand in for them), so it runs beside collect-demos already, and writes
+    nothing but that cache."""
     from frx import build
-    from frx.pipeline import bank, need
-    from frx.sim import state_io
     from frx.stages import fit_predictor
 
     cfg, r = jobs[0].cfg, jobs[0].cfg.residual
-    for job in jobs:
-        need(job.path(bank(job.k)), job.run_dir)
     net_p = build.predictor(cfg)
     like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-    runs = [PhaseRun(job.k - 1, None, state_io.load(job.path(bank(job.k))), None, zeros_like_tree(like),
-                     False)
-            for job in jobs]
+    starts = stand_in_bank(jobs[0].task)
+    runs = [PhaseRun(job.k - 1, None, starts, None, zeros_like_tree(like), False) for job in jobs]
     groups = int(r.program_groups)
     padded = _padded(runs[:groups] if groups else runs, groups)  # more runs train in turns of it
     ppo_cfg = build.ppo_config(cfg)
