@@ -91,6 +91,17 @@ def phase_starts(task: WrenchTask, batch: int, last: int) -> dict[int, tuple]:
     return {k: (st, float(np.mean(np.asarray(st.phase) == k))) for k, st in zip(phases, kept, strict=True)}
 
 
+def phase_banks(task: WrenchTask, n: int, last: int) -> tuple:
+    """(n resets, {k: state_io arrays of n states where phase k begins} for k = 0..last): start
+    banks to time each phase's env on states that phase sees (INSERT, ROTATE: the expert's,
+    `phase_starts`)."""
+    from frx.sim import state_io
+
+    resets = jax.jit(task.batched.reset)(jax.random.split(jax.random.PRNGKey(0), n))
+    states = {0: resets, **({k: st for k, (st, _) in phase_starts(task, n, last).items()} if last else {})}
+    return resets, {k: state_io.to_arrays(st) for k, st in states.items()}
+
+
 def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups: int = 1,
                         contacts: str = "full", compact_share: float = 1.0) -> dict:
     """Control steps/s of the residual env with a zero residual: both cameras every step, the
@@ -105,15 +116,11 @@ def measure_policy_loop(task: WrenchTask, policy, batch: int, steps: int, groups
     does with `contacts=phase`."""
     from frx.policies.encoder import wrist_trunk_params
     from frx.rl.residual_env import ResidualContext, make_env, stack_contexts
-    from frx.sim import state_io
 
     key = jax.random.PRNGKey(0)
-    starts = jax.jit(task.batched.reset)(jax.random.split(key, batch))
-    # Group g starts where phase g % 3 begins (INSERT/ROTATE: the expert's states there), so a
-    # phase model is timed on states that phase sees.
-    later = phase_starts(task, batch, min(groups - 1, 2)) if groups > 1 else {}
-    banks = {0: starts, **{k: st for k, (st, _) in later.items()}}
-    banks = {k: {n: jp.asarray(v) for n, v in state_io.to_arrays(st).items()} for k, st in banks.items()}
+    # Group g starts where phase g % 3 begins, so a phase model is timed on states that phase sees.
+    starts, banks = phase_banks(task, batch, min(groups - 1, 2))
+    banks = {k: {n: jp.asarray(v) for n, v in b.items()} for k, b in banks.items()}
     imgs = jax.jit(jax.vmap(task.images))(starts)
     obs = {"third": imgs["third"][:1], "wrist": imgs["wrist"][:1],
            "proprio": jax.vmap(task.proprio)(starts)[:1]}
@@ -206,7 +213,6 @@ def profile_residual(cfg, task: WrenchTask, spec: str, reps: int = 2) -> dict:
     or "f" (foresight), then the phases of the groups, e.g. "c123" (reproduce's three constant
     residuals in one program) or "f2" (boundary 2's foresight residual alone)."""
     from frx import build, profiling
-    from frx.sim import state_io
     from frx.stages import fit_predictor
     from frx.stages import train_residual as tr
 
@@ -215,26 +221,25 @@ def profile_residual(cfg, task: WrenchTask, spec: str, reps: int = 2) -> dict:
     phases = [int(c) - 1 for c in spec[1:]]
     ppo_cfg = build.ppo_config(cfg)
     n = ppo_cfg.num_envs
-    starts = {0: task.batched.reset(jax.random.split(jax.random.PRNGKey(0), n))}
-    if max(phases):
-        starts.update({k: st for k, (st, _) in phase_starts(task, n, max(phases)).items()})
+    _, banks = phase_banks(task, n, max(phases))
     net_p = build.predictor(cfg)
     like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-    runs = [tr.PhaseRun(k, None, state_io.to_arrays(starts[k]), None, tr.zeros_like_tree(like),
-                        spec[0] == "f") for k in phases]
+    runs = [tr.PhaseRun(k, None, banks[k], None, tr.zeros_like_tree(like), spec[0] == "f")
+            for k in phases]
     _, _, update, _, ts, opt = tr.prepare(
         task, runs, build.flow_config(cfg), ppo_cfg, float(cfg.residual.alpha), int(cfg.seed),
         build.net_sizes(cfg), int(cfg.residual.bank_size), fit_predictor.shaping(net_p),
         str(cfg.contacts), float(cfg.compact_share))
     ts, opt = tr.place(ts, opt, n)
+    joint = np.zeros(len(phases), bool)  # one warm-up flag per group, as the stage passes them
     t0 = time.perf_counter()
-    collect = update.collect.lower(ts, False).compile()
-    rolled = collect(ts, False)
-    improve = update.improve.lower(ts, opt, rolled, False).compile()
+    collect = update.collect.lower(ts, joint).compile()
+    rolled = collect(ts, joint)
+    improve = update.improve.lower(ts, opt, rolled, joint).compile()
     compile_s = time.perf_counter() - t0
     steps = len(phases) * n * ppo_cfg.rollout_len
-    rollout = profiling.profile(collect, (ts, False), reps)
-    learn = profiling.profile(improve, (ts, opt, rolled, False), reps)
+    rollout = profiling.profile(collect, (ts, joint), reps)
+    learn = profiling.profile(improve, (ts, opt, rolled, joint), reps)
     return {"spec": spec, "groups": len(phases), "num_envs": n, "env_steps": steps,
             "contacts": str(cfg.contacts), "compact_share": float(cfg.compact_share),
             "compile_s": compile_s, "rollout": rollout, "learn": learn,

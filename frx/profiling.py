@@ -19,7 +19,7 @@ import re
 import tempfile
 import time
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -194,8 +194,3 @@ def table(result: dict, title: str, per: float = 1.0, unit: str = "") -> str:
         rows.append(f"  no op of the module in the trace; lines read: {result.get('trace_lines')}")
     return "\n".join(rows)
 
-
-def timed(fn: Callable, *args) -> tuple[Any, float]:
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return out, time.perf_counter() - t0
