@@ -10,6 +10,17 @@ work fills those gaps instead of adding to the wall time. The lanes share the ru
 through the artifacts alone: a step starts only once every artifact it reads is finished
 (`pipeline.plan_needs`), and a side step that fails is run again by the main lane, in order,
 where it is first needed, so a failure beside costs time, never the result.
+
+Steps that are host work alone (`host`: the --compile-only steps, which compile programs and run
+none) take a second side lane, the host lane, so a compile never waits behind a GPU step beside
+(a terminal collection, the earlier phases' training, an evaluation) nor holds one up. The host
+lane compiles the programs in the order their stages can start: the latest step other than a
+compile each of them needs, in plan order (then as the main lane needs them). So the earlier
+phases' constant residual, runnable from train-base on and ~85 iterations long, compiles second,
+not last (where the main lane's first use would put it: only the last evaluation reads it).
+Session 42 ran this scheduler over the paper reproduce's plan with stage times measured on an
+H200 (`tools/lanes_timeline.py`; the lanes' contention for the GPU and the host not modelled):
+30.0 min with one side lane, 23.4 with the two.
 """
 
 from __future__ import annotations
@@ -27,7 +38,8 @@ class Lanes:
     """`run_main(i)` / `run_side(i)` run step i (in this process / beside it) and return its
     exit code; `stop_side()` ends the side step in flight (called once the main lane failed).
     `optional`: side steps that only make others faster (`--compile-only`): one the main lane
-    reaches before the side lane has started it is dropped, not run."""
+    reaches before the side lane has started it is dropped, not run. `host`: side steps that
+    run in the host lane (a second side lane) instead."""
 
     plan: list[list[str]]
     needs: list[set[int]]
@@ -37,6 +49,7 @@ class Lanes:
     stop_side: Callable[[], None] = lambda: None
     optional: set[int] = field(default_factory=set)
     on_event: Callable[[str, int, float, int, str], None] = lambda what, i, s, rc, lane: None
+    host: set[int] = field(default_factory=set)
     state: dict[int, str] = field(default_factory=dict)
     times: list[tuple[int, float, str]] = field(default_factory=list)  # (step, seconds, lane)
 
@@ -52,11 +65,24 @@ class Lanes:
             first_use[i] = min([j if j not in self.side else first_use[j]
                                 for j, n in enumerate(self.needs) if i in n], default=len(self.plan))
         self._side_order = sorted(self.side, key=lambda i: (first_use[i], i))
+        # The host lane: each compile when its stage could start but for it (the latest of the
+        # stage's other needs that is no compile), earliest first.
+        host = self.host & self.side
+
+        def runnable(u: int) -> int:
+            return max((j for j in self.needs[u] if j not in host), default=-1)
+        ready = {i: min((runnable(u) for u, n in enumerate(self.needs) if i in n), default=len(self.plan))
+                 for i in host}
+        self._host_order = sorted(host, key=lambda i: (ready[i], first_use[i], i))
 
     def run(self) -> int:
         """Exit code of the first main-lane failure, else 0 (every step done)."""
-        worker = threading.Thread(target=self._side_lane, daemon=True)
-        worker.start()
+        lanes = [([i for i in self._side_order if i not in self._host_order], "side")]
+        if self._host_order:
+            lanes.append((self._host_order, "host"))
+        workers = [threading.Thread(target=self._side_lane, args=lane, daemon=True) for lane in lanes]
+        for worker in workers:
+            worker.start()
         rc = 1  # an exception (KeyboardInterrupt) ends the side lane too
         try:
             rc = self._main()
@@ -66,7 +92,8 @@ class Lanes:
                     self._abort = True
                     self._cond.notify_all()
                 self.stop_side()
-            worker.join()
+            for worker in workers:
+                worker.join()
         return rc
 
     def _main(self) -> int:
@@ -109,14 +136,14 @@ class Lanes:
         self.on_event("end", i, s, rc, lane)
         return rc
 
-    def _side_lane(self) -> None:
+    def _side_lane(self, order: list[int], lane: str) -> None:
         try:
             while True:
                 with self._cond:
                     while True:
                         if self._abort:
                             return
-                        todo = [i for i in self._side_order if self.state[i] == PENDING
+                        todo = [i for i in order if self.state[i] == PENDING
                                 and not any(self.state[j] == FAILED for j in self.needs[i])]
                         if not todo:
                             return
@@ -127,7 +154,7 @@ class Lanes:
                             self.state[i] = RUNNING
                             break
                         self._cond.wait(0.5)
-                self._run(i, self.run_side, "side")
+                self._run(i, self.run_side, lane)
         finally:
             with self._cond:
                 self._cond.notify_all()

@@ -412,6 +412,12 @@ def side_steps(plan: list[list[str]]) -> set[int]:
             or _off_algorithm1(a)}
 
 
+def host_steps(plan: list[list[str]], side: set[int]) -> set[int]:
+    """The side steps that run in the host lane (frx.lanes): the --compile-only ones, which
+    compile programs and run none."""
+    return {i for i in side if "--compile-only" in plan[i]}
+
+
 def optional_steps(plan: list[list[str]], side: set[int]) -> set[int]:
     """Side steps that only save the main lane time, dropped (not run) when the main lane
     needs them before the side lane has started them: the --compile-only steps (the stage
@@ -606,8 +612,9 @@ def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str]
     """Run stage commands in order, in this process (`run_one`: compiled programs are shared
     between stages) or each in its own (`isolate`); stop at the first failure. Returns (exit
     code, [(stage, seconds)]). With `needs` (`plan_needs`: --overlap), the side steps
-    (`side_steps`) run in a side lane, each in its own process (output to `side_log`), beside
-    the main lane (frx.lanes)."""
+    (`side_steps`) run beside the main lane, each in its own process: the compiles in the host
+    lane (output to side_log's `_compile` sibling), the others in the side lane (output to
+    `side_log`) (frx.lanes)."""
     import subprocess
 
     from frx.compiled import release_if_many_maps
@@ -618,8 +625,9 @@ def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str]
     if plan_only:
         for i in range(len(plan)):
             after = ", ".join(str(j + 1) for j in sorted(needs[i])) if needs is not None else ""
-            where = "" if i not in side else (f" (beside the main lane, after {after})" if after
-                                               else " (beside the main lane, from the start)")
+            lane = "the host lane" if i in host_steps(plan, side) else "beside the main lane"
+            where = "" if i not in side else (f" ({lane}, after {after})" if after
+                                               else f" ({lane}, from the start)")
             print(f"{tag(i)}{where} frx {' '.join(cmd_of(i))}", flush=True)
         return 0, []
 
@@ -686,15 +694,19 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
 
     running: dict[int, subprocess.Popen] = {}
     lock = threading.Lock()
+    host = host_steps(plan, side)
+    # The host lane's processes run at the same time as the side lane's: a log each.
+    host_log = side_log.with_name(f"{side_log.stem}_compile{side_log.suffix}")
 
     def side_step(i: int) -> int:
-        _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} (output: {side_log})")
+        out = host_log if i in host else side_log
+        _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} (output: {out})")
         if clock is not None:
             clock.begin(" ".join(plan[i]))
             clock.beside(" ".join(plan[i]))
         try:
-            side_log.parent.mkdir(parents=True, exist_ok=True)
-            with open(side_log, "a") as log:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with open(out, "a") as log:
                 log.write(f"\n== {tag(i)} frx {' '.join(cmd_of(i))}\n")
                 log.flush()
                 with lock:
@@ -723,15 +735,16 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
             why = ("the next evaluate measures its rows" if plan[i][0] == "evaluate"
                    else "the stage compiles its own")
             _say(f"{tag(i)} frx {' '.join(plan[i])}: not started beside in time; {why}")
-        if what != "end" or lane != "side":
+        if what != "end" or lane == "main":
             return
         if rc == 0:
             _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} done in {s:.1f}s")
         else:
             _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} failed (exit {rc}; see "
-                 f"{side_log}); the main lane runs it again where it is needed")
+                 f"{host_log if i in host else side_log}); the main lane runs it again where it is needed")
 
-    lanes = Lanes(plan, needs, side, main_step, side_step, stop_side, optional_steps(plan, side), event)
+    lanes = Lanes(plan, needs, side, main_step, side_step, stop_side, optional_steps(plan, side), event,
+                  host=host)
     rc = lanes.run()
     times = [(" ".join(plan[i]), s) for i, s, _ in lanes.times]
     if rc != 0:

@@ -40,7 +40,7 @@ def test_the_reproduce_plans_dependencies_follow_the_artifacts_each_stage_reads(
     assert all(j < i for i, n in enumerate(needs) for j in n)
 
 
-def _fake_lanes(plan, needs, side, seconds, fail_side=(), fail_main=(), optional=()):
+def _fake_lanes(plan, needs, side, seconds, fail_side=(), fail_main=(), optional=(), host=()):
     """Lanes whose steps sleep `seconds[i]` and record when they ran and where."""
     log, lock, stopped = [], threading.Lock(), threading.Event()
     runs = {}
@@ -60,7 +60,7 @@ def _fake_lanes(plan, needs, side, seconds, fail_side=(), fail_main=(), optional
             return 1 if (lane, i) in fails else 0
         return run
 
-    lanes = Lanes(plan, needs, side, step("main"), step("side"), stopped.set, set(optional))
+    lanes = Lanes(plan, needs, side, step("main"), step("side"), stopped.set, set(optional), host=set(host))
     return lanes, log, runs
 
 
@@ -271,3 +271,77 @@ def test_the_main_lane_runs_a_side_step_it_needs_before_the_side_lane_starts_it(
     labels_end = next(e for i, _, _, e in log if i == 5)
     assert labels_end - t0 < 1.0  # did not wait for the side lane's long step
     assert time.monotonic() - t0 < 1.5 + 1.0
+
+
+def test_compiles_run_in_a_host_lane_of_their_own_in_the_order_their_stages_can_start(tmp_path):
+    """The --compile-only steps take the host lane: each program compiles when its stage could
+    otherwise start (the earlier phases' constant residual from train-base on: second, not last),
+    and a compile runs while the side lane collects terminal states."""
+    plan = pipeline.reproduce_plan(overlap=True)
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
+    needs, side = pipeline.plan_needs(plan, cfg), pipeline.side_steps(plan)
+    host = pipeline.host_steps(plan, side)
+    assert host == {i for i, a in enumerate(plan) if "--compile-only" in a} and host < side
+    order = Lanes(plan, needs, side, lambda i: 0, lambda i: 0, host=host)._host_order
+    assert [" ".join(plan[i][:4]) for i in order] == [
+        "train-residual --phase 3 reward=constant", "train-residual --phase 1,2 reward=constant",
+        "label-rollouts --phase 2 --compile-only", "train-residual --phase 2 reward=foresight",
+        "label-rollouts --phase 1 --compile-only", "train-residual --phase 1 reward=foresight"]
+    seconds = [0.02] * len(plan)
+    term2 = plan.index(["collect-terminals", "--phase", "2"])
+    seconds[term2] = 0.4
+    for i in host:
+        seconds[i] = 0.1
+    lanes, log, runs = _fake_lanes(plan, needs, side, seconds, host=host)
+    assert lanes.run() == 0
+    spans = {i: (t, e) for i, _, t, e in log}
+    assert all(n == 1 for n in runs.values())
+    for i, n in enumerate(needs):
+        assert all(spans[j][1] <= spans[i][0] for j in n), (plan[i], [plan[j] for j in n])
+    # Some compile ran while terminals were collected: two lanes beside the main lane.
+    assert any(spans[i][0] < spans[term2][1] and spans[term2][0] < spans[i][1] for i in host)
+
+
+def test_the_host_lane_shortens_the_modelled_paper_reproduce():
+    """tools/lanes_timeline.py: the scheduler over the paper plan with per-stage seconds
+    measured on an H200. One side lane leaves the main lane waiting at the end for the earlier
+    phases' training and the evaluations beside; the host lane takes that wait away."""
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1] / "tools"))
+    import lanes_timeline
+
+    one, _ = lanes_timeline.timeline(one_side=True, scale=0.002)
+    two, log = lanes_timeline.timeline(scale=0.002)
+    assert two < 0.88 * one, (one, two)
+    at = {stage: (s, e) for stage, _, s, e in log}
+    # The earlier phases' training starts before boundary 2's labels and ends before phase 1's
+    # foresight run does, so the last evaluation waits for nothing beside.
+    c12 = at["train-residual --phase 1,2 reward=constant"]
+    assert c12[0] < at["label-rollouts --phase 2"][0]
+    assert c12[1] < at["train-residual --phase 1 reward=foresight"][1]
+
+
+def test_a_host_lane_process_writes_its_own_log(tmp_path, capsys):
+    """A compile-only step runs as a process in the host lane with its output in the side log's
+    `_compile` sibling (the side lane's processes run at the same time and write the side log);
+    one that fails (here at once: a phase the task lacks) is dropped (the stage compiles its
+    own), not run again."""
+    plan = [["collect-demos"], ["label-rollouts", "--phase", "9", "--compile-only"],
+            ["collect-terminals", "--phase", "2"], ["train-base"]]
+    needs = [set(), set(), {0}, {0}]
+    log = tmp_path / "logs" / "reproduce_side.log"
+    over = ["scale=smoke", f"run_dir={tmp_path / 'absent'}"]
+
+    def run_one(cmd):
+        time.sleep(1.0 if cmd[0] == "train-base" else 0.0)
+        return 0
+
+    rc, times = pipeline.run_plan("reproduce", plan, "wrench", over, False, False, False, run_one,
+                                  needs=needs, side_log=log)
+    assert rc == 0
+    compile_log = tmp_path / "logs" / "reproduce_side_compile.log"
+    assert "label-rollouts --phase 9 --compile-only" in compile_log.read_text()
+    assert "--compile-only" not in log.read_text() and "collect-terminals" in log.read_text()
+    out = capsys.readouterr().out
+    assert f"--compile-only (output: {compile_log})" in out
+    assert f"--compile-only failed (exit 2; see {compile_log})" in out
+    assert [s for s, _ in times].count("label-rollouts --phase 9 --compile-only") == 1

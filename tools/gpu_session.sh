@@ -286,13 +286,14 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     # xla-ab: the residual env's loop (bench-policy at 512 envs x AB_GROUPS groups (default 1),
     # phase models, as train-residual's rollout steps it) under each of XLA_AB's variants,
     # NAME=FLAGS[;OVERRIDES] separated by "|": FLAGS are XLA_FLAGS, OVERRIDES frx config
-    # overrides (space-separated). Default, in order: as it comes; MJX's solver loop of known
-    # trip count (task.solver_chunk=8: no host round trip; frx/sim/solver_loop.py); XLA's command
-    # buffers with WHILE and CONDITIONAL added (a CUDA graph then keeps the loops on the device);
-    # both; the solver checking convergence every 3 iterations (a third of the round trips).
-    # One compile each (~1-2 min).
+    # overrides (space-separated). Default, in order: as it comes; XLA's command buffers with
+    # WHILE and CONDITIONAL added (a CUDA graph then keeps the loops on the device); that with
+    # MJX's solver loop of known trip count (task.solver_chunk=8, frx/sim/solver_loop.py). The
+    # solver loop alone lost (session 42, H200: 0.65x; the early exit saves more than its round
+    # trips cost): XLA_AB='default=|chunk8=;task.solver_chunk=8' measures it again.
+    # One compile each (~1-2 min; the first variant ~3 min: the bench's small programs too).
     xla-ab) W=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
-          IFS='|' read -r -a variants <<< "${XLA_AB:-default=|chunk8=;task.solver_chunk=8|while=$W|chunk8+while=$W;task.solver_chunk=8|chunk3=;task.solver_chunk=3}"
+          IFS='|' read -r -a variants <<< "${XLA_AB:-default=|while=$W|chunk8+while=$W;task.solver_chunk=8}"
           for v in "${variants[@]}"; do name=${v%%=*}; spec=${v#*=}; flags=${spec%%;*}
              [ "$spec" = "$flags" ] && over="" || over=${spec#*;}
              # XLA reads a value not starting with "--" (a lone space) as a file of flags: none, unset.

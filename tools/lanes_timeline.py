@@ -1,0 +1,101 @@
+"""The timeline `frx reproduce --overlap` would take under frx.lanes' scheduler, given each
+stage's duration: the real plan, dependencies and lanes, with steps that sleep their duration
+scaled down (1 s of stage -> SCALE s here). Contention between lanes is not modelled: durations
+are those measured beside other work where the note says so.
+
+    PYTHONPATH=. python tools/lanes_timeline.py            # the lanes as built
+    PYTHONPATH=. python tools/lanes_timeline.py --one-side # every side step in one lane (before session 42)
+
+A dropped compile-only step adds its compile to the stage that needed it; an evaluation adds the
+rows of earlier evaluations that were dropped (it measures every row not yet kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import threading
+import time
+
+from frx import config, pipeline
+from frx.lanes import DROPPED, Lanes
+
+# Seconds per stage at paper scale: H200 measurements (NOTES.md sessions 37, 41, 42) where there
+# are any, H100 ones scaled by the ~1.5-1.8x the two cards' PPO iterations differ by otherwise.
+DURATIONS = {
+    "collect-demos": 110,  # s37 H200: 117 / 98
+    "train-base": 134,  # s37 H200
+    "train-residual --phase 3 reward=constant --compile-only": 150,  # s41 H100: 224
+    "train-residual --phase 1,2 reward=constant --compile-only": 170,  # s42 H200: 141 (cut) / 197
+    "label-rollouts --phase 2 --compile-only": 100,  # s41 H100: 117
+    "train-residual --phase 2 reward=foresight --compile-only": 100,  # s42 H200: 176 beside its stage
+    "label-rollouts --phase 1 --compile-only": 80,  # s42 H200: 87
+    "train-residual --phase 1 reward=foresight --compile-only": 97,  # s42 H200
+    "train-residual --phase 3 reward=constant": 240,  # 85 its x ~2.4 s + ~35 s first iteration
+    "train-residual --phase 1,2 reward=constant": 500,  # s42 H200: ~5.3 s an iteration beside
+    "collect-terminals --phase 2": 100,  # s37 H200: 89
+    "collect-terminals --phase 1": 50,  # s37 H200: 33
+    "label-rollouts --phase 2": 75,  # s41 H100 streamed: 89
+    "fit-predictor --phase 2": 30,  # s37 H200: 27
+    "train-residual --phase 2 reward=foresight": 270,  # s42 H200: 288 with compiles beside
+    "label-rollouts --phase 1": 104,  # s42 H200
+    "fit-predictor --phase 1": 39,  # s42 H200
+    "train-residual --phase 1 reward=foresight": 300,  # s42 H200: 2.75 + 0.44 s an iteration beside
+    "report": 2,
+}
+# The k-th evaluation's own rows: the bases' and constant residuals', phase 2's foresight rows
+# from INSERT and ROTATE starts, the GRASP-first foresight rows (s37 H200: 281 s for the first
+# two methods unstreamed, 113 s for the last).
+EVALUATIONS = (250, 100, 100)
+SCALE = 0.004
+
+
+def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluations=EVALUATIONS,
+             scale: float = SCALE) -> tuple[float, list[tuple[str, str, float, float]]]:
+    """(end, [(stage, lane, start, end)]) in seconds of the modelled run."""
+    durations = durations or DURATIONS
+    plan = pipeline.reproduce_plan(overlap=True)
+    cfg = config.load("wrench", ["scale=paper", f"run_dir={tempfile.mkdtemp()}/run"])
+    needs, side = pipeline.plan_needs(plan, cfg), pipeline.side_steps(plan)
+    evals = [i for i, a in enumerate(plan) if a == ["evaluate"]]
+    name = lambda i: " ".join(plan[i])  # noqa: E731
+    log, lock, t0, lanes = [], threading.Lock(), time.monotonic(), {}
+
+    def seconds(i: int) -> float:
+        st = lanes["it"].state
+        if i in evals:
+            k = evals.index(i)
+            return evaluations[k] + sum(evaluations[j] for j in range(k) if st[evals[j]] == DROPPED)
+        compiled = [j for j, a in enumerate(plan) if name(j) == name(i) + " --compile-only"]
+        return durations[name(i)] + sum(durations[name(j)] for j in compiled if st[j] == DROPPED)
+
+    def step(lane):
+        def run(i):
+            s = time.monotonic()
+            time.sleep(seconds(i) * scale)
+            with lock:
+                log.append((name(i), "host" if i in host else lane, (s - t0) / scale,
+                            (time.monotonic() - t0) / scale))
+            return 0
+        return run
+
+    host = set() if one_side else pipeline.host_steps(plan, side)
+    lanes["it"] = lanes_kind(plan, needs, side, step("main"), step("side"),
+                             optional=pipeline.optional_steps(plan, side), host=host)
+    assert lanes["it"].run() == 0
+    log.sort(key=lambda r: r[2])
+    return max(e for *_, e in log), log
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--one-side", action="store_true", help="every side step in one lane")
+    args = ap.parse_args()
+    end, log = timeline(one_side=args.one_side)
+    for stage, lane, s, e in log:
+        print(f"{lane:5s} {s:7.0f} {e:7.0f}  {stage}")
+    print(f"end {end:.0f} s = {end / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()
