@@ -227,15 +227,16 @@ def contacts_per_env(task: WrenchTask) -> int:
     return task.contact_slots
 
 
-def profile_residual(cfg, task: WrenchTask, spec: str, reps: int = 2) -> dict:
-    """Where train-residual's iteration spends its device time, by named scope (frx.profiling):
-    the program `frx train-residual` builds (train_residual.prepare: the same groups, contact
-    models, compact share and predictor hook), from the expert's phase starts (as
-    measure_policy_loop) and stand-ins for the frozen parts (zero base variables and predictor:
-    inputs of the program, so the cost is the trained one's). `spec`: the reward, "c" (constant)
-    or "f" (foresight), then the phases of the groups, e.g. "c123" (reproduce's three constant
-    residuals in one program) or "f2" (boundary 2's foresight residual alone)."""
-    from frx import build, profiling
+def _residual_iteration(cfg, task: WrenchTask, spec: str) -> dict:
+    """train-residual's iteration as `frx train-residual` builds it (train_residual.prepare: the
+    same groups, contact models, compact share and predictor hook), from the expert's phase
+    starts (as measure_policy_loop) and stand-ins for the frozen parts (zero base variables and
+    predictor: inputs of the program, so the cost is the trained one's), compiled: {"collect",
+    "improve": compiled programs, "collect_args", "improve_args", "meta": what the results
+    record}. `spec`: the reward, "c" (constant) or "f" (foresight), then the phases of the
+    groups, e.g. "c123" (reproduce's three constant residuals in one program) or "f2"
+    (boundary 2's foresight residual alone)."""
+    from frx import build
     from frx.stages import fit_predictor
     from frx.stages import train_residual as tr
 
@@ -249,24 +250,54 @@ def profile_residual(cfg, task: WrenchTask, spec: str, reps: int = 2) -> dict:
     like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
     runs = [tr.PhaseRun(k, None, banks[k], None, tr.zeros_like_tree(like), spec[0] == "f")
             for k in phases]
+    runs = tr._padded(runs, int(cfg.residual.program_groups))  # the program the stage builds
     _, _, update, _, ts, opt = tr.prepare(
         task, runs, build.flow_config(cfg), ppo_cfg, float(cfg.residual.alpha), int(cfg.seed),
         build.net_sizes(cfg), int(cfg.residual.bank_size), fit_predictor.shaping(net_p),
         str(cfg.contacts), float(cfg.compact_share))
     ts, opt = tr.place(ts, opt, n)
-    joint = np.zeros(len(phases), bool)  # one warm-up flag per group, as the stage passes them
+    joint = np.zeros(len(runs), bool)  # one warm-up flag per group, as the stage passes them
     t0 = time.perf_counter()
     collect = update.collect.lower(ts, joint).compile()
     rolled = collect(ts, joint)
     improve = update.improve.lower(ts, opt, rolled, joint).compile()
     compile_s = time.perf_counter() - t0
-    steps = len(phases) * n * ppo_cfg.rollout_len
-    rollout = profiling.profile(collect, (ts, joint), reps)
-    learn = profiling.profile(improve, (ts, opt, rolled, joint), reps)
-    return {"spec": spec, "groups": len(phases), "num_envs": n, "env_steps": steps,
-            "contacts": str(cfg.contacts), "compact_share": float(cfg.compact_share),
-            "compile_s": compile_s, "rollout": rollout, "learn": learn,
-            "env_steps_per_s": steps / rollout["wall_s"], "device": str(jax.devices()[0])}
+    meta = {"spec": spec, "groups": len(phases), "program_groups": len(runs), "num_envs": n,
+            "env_steps": len(runs) * n * ppo_cfg.rollout_len, "contacts": str(cfg.contacts),
+            "compact_share": float(cfg.compact_share), "compile_s": compile_s,
+            "device": str(jax.devices()[0])}
+    return {"collect": collect, "improve": improve, "collect_args": (ts, joint),
+            "improve_args": (ts, opt, rolled, joint), "meta": meta}
+
+
+def profile_residual(cfg, task: WrenchTask, spec: str, reps: int = 2) -> dict:
+    """Where train-residual's iteration (`_residual_iteration`) spends its device time, by named
+    scope (frx.profiling)."""
+    from frx import profiling
+
+    it = _residual_iteration(cfg, task, spec)
+    rollout = profiling.profile(it["collect"], it["collect_args"], reps)
+    learn = profiling.profile(it["improve"], it["improve_args"], reps)
+    return {**it["meta"], "rollout": rollout, "learn": learn,
+            "env_steps_per_s": it["meta"]["env_steps"] / rollout["wall_s"]}
+
+
+def time_residual(cfg, task: WrenchTask, spec: str, reps: int = 3) -> dict:
+    """train-residual's iteration (`_residual_iteration`) timed as the stage runs it, without a
+    profiler: seconds of the rollout and of the learning per iteration (the mean of `reps` after
+    one untimed run of each), so XLA flag variants are compared on the program the critical
+    path runs (`gpu_session.sh xla-ab`), not the env's loop alone."""
+    it = _residual_iteration(cfg, task, spec)
+    out = {}
+    for part in ("collect", "improve"):
+        fn, args = it[part], it[f"{part}_args"]
+        jax.block_until_ready(fn(*args))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            jax.block_until_ready(fn(*args))
+        out[part] = (time.perf_counter() - t0) / reps
+    return {**it["meta"], "rollout_s": out["collect"], "learn_s": out["improve"], "reps": reps,
+            "env_steps_per_s": it["meta"]["env_steps"] / out["collect"]}
 
 
 def profile_rollout(cfg, task: WrenchTask, use_residual: bool = True, reps: int = 2) -> dict:

@@ -105,6 +105,10 @@ class Bench:
     # bases alone (also collect-terminals' and label-rollouts'; frx.bench.profile_rollout).
     profile: list[str] = num([], allowed="a list of c|f then phases (c123, f2), eval, eval_base",
                              doc="programs to profile by named scope")
+    # Each entry, train-residual's iteration ("c1", "f2", ... as for profile) timed without a
+    # profiler: seconds of rollout and learning per iteration (frx.bench.time_residual).
+    rollouts: list[str] = num([], allowed="a list of c|f then phases (c1, c123, f2)",
+                              doc="train-residual iterations to time")
 
 
 @dataclass

@@ -383,13 +383,15 @@ def test_gpu_session_xla_ab_runs_each_variant_with_its_flags_and_overrides_befor
     calls = log.read_text().splitlines()
     assert [c.split()[0] for c in calls] == ["XLA_FLAGS=unset", "XLA_FLAGS=unset", "XLA_FLAGS=--xla_x=A,B",
                                              "XLA_FLAGS=unset"]
-    assert all(c.split()[1] == "bench" and "bench.policy_batch=512" in c for c in calls)
+    assert all(c.split()[1] == "bench" and "bench.policy_batch=0" in c and "bench.rollouts=[c1]" in c
+               for c in calls)
     assert [c.split("task.solver_chunk=")[1].split()[0] if "solver_chunk" in c else None
             for c in calls] == [None, "8", None, "3"]
     assert [c.split("--json ")[1].rsplit("/", 1)[1] for c in calls] == [
         "xla_ab_default.json", "xla_ab_chunk8.json", "xla_ab_while.json", "xla_ab_chunk3.json"]
     assert "== xla-ab-while failed" in r.stdout
-    assert "no xla_ab_*.json with a policy_loop" in r.stdout  # the table's turn (fake benches write none)
+    # The table's turn (the fake benches write no JSON).
+    assert "no xla_ab_*.json with a rollout or a policy_loop" in r.stdout
 
 
 @pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
@@ -456,5 +458,17 @@ def test_ab_table_puts_each_variant_beside_the_default_in_run_order(tmp_path):
         os.utime(f, (1_000 + i, 1_000 + i))
     (tmp_path / "xla_ab_broken.json").write_text(json.dumps({"throughput": []}))  # a failed variant's
     lines = ab_table.table(ab_table.rows(tmp_path)).splitlines()
-    assert lines[2] == "| default | 20000 | 1.00 | 60.0 | 12 / 1 | gpu |"
-    assert lines[3] == "| chunk8 | 30000 | 1.50 | 61.0 | 2 / 1 | gpu |" and len(lines) == 4
+    assert lines[2] == "| default | env loop | 20000 | 1.00 | - | 60.0 | 12 / 1 | gpu |"
+    assert lines[3] == "| chunk8 | env loop | 30000 | 1.50 | - | 61.0 | 2 / 1 | gpu |" and len(lines) == 4
+    # train-residual's iteration (bench.rollouts), each program against the default's same one.
+    other = tmp_path / "rollouts"
+    other.mkdir()
+    for i, (name, rate) in enumerate((("default", 16_000.0), ("while", 24_000.0))):
+        f = other / f"xla_ab_{name}.json"
+        row = {"spec": "c1", "env_steps_per_s": rate, "rollout_s": 32768 / rate, "learn_s": 0.33,
+               "compile_s": 90.0, "device": "gpu"}
+        f.write_text(json.dumps({"rollouts": [row]}))
+        os.utime(f, (2_000 + i, 2_000 + i))
+    lines = ab_table.table(ab_table.rows(other)).splitlines()
+    assert lines[2] == "| default | rollout c1 | 16000 | 1.00 | 2.048 / 0.330 | 90.0 | - | gpu |"
+    assert lines[3] == "| while | rollout c1 | 24000 | 1.50 | 1.365 / 0.330 | 90.0 | - | gpu |"

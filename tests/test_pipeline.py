@@ -502,6 +502,44 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
     assert "already compiled into this machine's compilation cache" in _frx(*plain).stdout
 
 
+def test_bench_times_the_iteration_train_residual_runs(tmp_path, monkeypatch):
+    """`frx bench bench.rollouts=[c1]` (and bench.profile) time the very rollout program
+    `train-residual --phase 1 reward=constant` trains with (here as its --compile-only lowers it:
+    the test above shows that is the stage's), so an XLA flag variant is judged on the critical
+    path's program. Lowered only, not compiled."""
+    from frx import bench, build, config
+    from frx.rl import ppo
+
+    class Captured(Exception):
+        pass
+
+    seen: dict[str, list[str]] = {}
+
+    def spy(self, ts, opt, critic_only):
+        collect = self.collect.lower(ts, critic_only)
+        rolled = jax.tree.map(lambda o: jax.ShapeDtypeStruct(o.shape, o.dtype), collect.out_info)
+        seen["stage"] = [collect.as_text(), self.improve.lower(ts, opt, rolled, critic_only).as_text()]
+        raise Captured
+
+    monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
+    empty_dir = tmp_path / "empty"
+    empty_dir.mkdir()
+    with pytest.raises(Captured), contextlib.redirect_stdout(io.StringIO()):
+        run_cli(["train-residual", "--phase", "1", "reward=constant", "--compile-only", "scale=smoke",
+                 f"run_dir={empty_dir}"])
+
+    def lowered_only(self, *a, **k):  # the bench's first compile is its rollout program
+        seen.setdefault("bench", []).append(self.as_text())
+        raise Captured
+
+    monkeypatch.setattr(jax.stages.Lowered, "compile", lowered_only)
+    cfg = config.load("wrench", ["scale=smoke", f"run_dir={empty_dir}"])
+    with pytest.raises(Captured):
+        bench.time_residual(cfg, build.make_task(cfg), "c1")
+    assert len(seen["stage"][0]) > 10_000
+    assert seen["bench"][0] == seen["stage"][0]
+
+
 @pytest.mark.parametrize("stream", [True, False])
 def test_label_compile_only_lowers_the_program_the_stage_then_runs(run_dir, tmp_path, monkeypatch, stream):
     """`label-rollouts --compile-only` (beside collect-demos in `frx reproduce --overlap`), from an

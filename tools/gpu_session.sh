@@ -283,8 +283,11 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
                "$(declare -f cc); cc 1 both_g1 bench.policy_start_at=\$CC_AT > \$DEV/res/cc_both_g1.log 2>&1 &
                 cc 2 both_g2 bench.policy_start_at=\$CC_AT; wait; cat \$DEV/res/cc_both_g1.log"
           python3 -c "import json, glob; [print(f, {k: json.load(open(f)).get('policy_loop', {}).get(k) for k in ('groups', 'steps_per_s', 'timed_from', 'timed_to')}) for f in sorted(glob.glob('$DEV/res/cc_*.json'))]" ;;
-    # xla-ab: the residual env's loop (bench-policy at 512 envs x AB_GROUPS groups (default 1),
-    # phase models, as train-residual's rollout steps it) under each of XLA_AB's variants,
+    # xla-ab: train-residual's iteration (AB_ROLLOUTS, default c1: phase 1's constant residual,
+    # 512 envs on its phase model, rollout and learning timed; bench.rollouts) and, with AB_BATCH
+    # > 0, the residual env's loop alone (bench-policy at AB_BATCH envs x AB_GROUPS groups;
+    # session 42: a rollout takes ~2x that loop's time, so the loop is not the program to judge
+    # flags on) under each of XLA_AB's variants,
     # NAME=FLAGS[;OVERRIDES] separated by "|": FLAGS are XLA_FLAGS, OVERRIDES frx config
     # overrides (space-separated). Default, in order: as it comes; XLA's command buffers with
     # WHILE and CONDITIONAL added (a CUDA graph then keeps the loops on the device); that with
@@ -300,7 +303,8 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
              xf=$(echo "${XLA_FLAGS:-} $flags" | xargs); if [ -n "$xf" ]; then xe=(env XLA_FLAGS="$xf"); else xe=(env -u XLA_FLAGS); fi
              # shellcheck disable=SC2086  # $over: one override per word
              step "xla-ab-$name" "${xe[@]}" python3 -m frx.cli bench scale=$SCALE bench.bounds_batch=0 \
-               "bench.batch_sizes=[]" bench.render_only=true bench.policy_batch="${AB_BATCH:-512}" \
+               "bench.batch_sizes=[]" bench.render_only=true bench.policy_batch="${AB_BATCH:-0}" \
+               "bench.rollouts=[${AB_ROLLOUTS-c1}]" \
                bench.policy_groups="${AB_GROUPS:-1}" contacts=phase bench.steps="${CC_STEPS:-100}" \
                bench.policy_seconds="${CC_SECONDS:-45}" $over \
                --json "$DEV/res/xla_ab_$name.json" \

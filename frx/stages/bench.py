@@ -92,6 +92,15 @@ def stage(job) -> dict:
         print(profiling.table(r["rollout"], "  rollout", per=r["env_steps"], unit="env-step"))
         if "learn" in r:
             print(profiling.table(r["learn"], "  learning", per=r["env_steps"], unit="env-step"))
+    for spec in b.rollouts:
+        from frx.bench import time_residual
+
+        r = time_residual(job.cfg, task, str(spec))
+        result.setdefault("rollouts", []).append(r)
+        padded = f" ({r['program_groups']} in the program)" if r["program_groups"] != r["groups"] else ""
+        print(f"train-residual {spec}'s iteration: {r['groups']} group(s){padded} x {r['num_envs']} envs, "
+              f"contacts={r['contacts']}: rollout {r['rollout_s']:.3f} s ({r['env_steps_per_s']:.0f} "
+              f"env-steps/s), learning {r['learn_s']:.3f} s (compile {r['compile_s']:.1f} s)")
     if b.scaling_per_device:
         from frx.bench import scaling
 
