@@ -77,7 +77,8 @@ class Lanes:
 
     def run(self) -> int:
         """Exit code of the first main-lane failure, else 0 (every step done)."""
-        lanes = [([i for i in self._side_order if i not in self._host_order], "side")]
+        host = set(self._host_order)
+        lanes = [([i for i in self._side_order if i not in host], "side")]
         if self._host_order:
             lanes.append((self._host_order, "host"))
         workers = [threading.Thread(target=self._side_lane, args=lane, daemon=True) for lane in lanes]

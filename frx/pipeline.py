@@ -623,9 +623,10 @@ def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str]
     side = side_steps(plan) if needs is not None else set()
     tag = lambda i: f"{name} [{i + 1}/{len(plan)}]"  # noqa: E731
     if plan_only:
+        host = host_steps(plan, side)
         for i in range(len(plan)):
             after = ", ".join(str(j + 1) for j in sorted(needs[i])) if needs is not None else ""
-            lane = "the host lane" if i in host_steps(plan, side) else "beside the main lane"
+            lane = "the host lane" if i in host else "beside the main lane"
             where = "" if i not in side else (f" ({lane}, after {after})" if after
                                                else f" ({lane}, from the start)")
             print(f"{tag(i)}{where} frx {' '.join(cmd_of(i))}", flush=True)
@@ -697,9 +698,10 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
     host = host_steps(plan, side)
     # The host lane's processes run at the same time as the side lane's: a log each.
     host_log = side_log.with_name(f"{side_log.stem}_compile{side_log.suffix}")
+    log_of = lambda i: host_log if i in host else side_log  # noqa: E731
 
     def side_step(i: int) -> int:
-        out = host_log if i in host else side_log
+        out = log_of(i)
         _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} (output: {out})")
         if clock is not None:
             clock.begin(" ".join(plan[i]))
@@ -741,7 +743,7 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
             _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} done in {s:.1f}s")
         else:
             _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} failed (exit {rc}; see "
-                 f"{host_log if i in host else side_log}); the main lane runs it again where it is needed")
+                 f"{log_of(i)}); the main lane runs it again where it is needed")
 
     lanes = Lanes(plan, needs, side, main_step, side_step, stop_side, optional_steps(plan, side), event,
                   host=host)

@@ -445,6 +445,15 @@ def test_backward(run_dir):
         rescore.stdout + rescore.stderr
 
 
+def _unused_dir(tmp_path: Path) -> Path:
+    """An empty run dir at a path no earlier test session had: --compile-only's stamp (in the
+    persistent compilation cache, which outlives /tmp) is keyed by the run dir's path, and
+    pytest's tmp paths start again from pytest-0 once /tmp is cleared."""
+    import uuid
+
+    return tmp_path / f"empty-{uuid.uuid4().hex[:12]}"
+
+
 def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch):
     """`train-residual --compile-only` (what `frx reproduce --overlap` runs beside collect-demos
     and train-base, before any bank, base or predictor exists) builds the very programs the
@@ -471,7 +480,7 @@ def test_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path,
         raise Captured
 
     monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
-    empty_dir = tmp_path / "empty"  # not even the start banks
+    empty_dir = _unused_dir(tmp_path)  # not even the start banks
     empty_dir.mkdir()
     before = sorted(p.relative_to(empty_dir) for p in empty_dir.rglob("*"))
     # The stage itself: the trained base and the boundary-2 predictor test_backward made.
@@ -522,7 +531,7 @@ def test_bench_times_the_iteration_train_residual_runs(tmp_path, monkeypatch):
         raise Captured
 
     monkeypatch.setattr(ppo.SplitUpdate, "__call__", spy)
-    empty_dir = tmp_path / "empty"
+    empty_dir = _unused_dir(tmp_path)
     empty_dir.mkdir()
     with pytest.raises(Captured), contextlib.redirect_stdout(io.StringIO()):
         run_cli(["train-residual", "--phase", "1", "reward=constant", "--compile-only", "scale=smoke",
@@ -583,7 +592,7 @@ def test_label_compile_only_lowers_the_program_the_stage_then_runs(run_dir, tmp_
             return self.program(*args)
 
     monkeypatch.setattr(label_rollouts, "_starts", lambda task: StartsSpy(real_starts(task)))
-    empty_dir = tmp_path / "empty"
+    empty_dir = _unused_dir(tmp_path)
     empty_dir.mkdir()
     stage_dir = tmp_path / "stage"
     shutil.copytree(run_dir, stage_dir)

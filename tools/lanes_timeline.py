@@ -59,6 +59,7 @@ def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluatio
     needs, side = pipeline.plan_needs(plan, cfg), pipeline.side_steps(plan)
     evals = [i for i, a in enumerate(plan) if a == ["evaluate"]]
     name = lambda i: " ".join(plan[i])  # noqa: E731
+    host = set() if one_side else pipeline.host_steps(plan, side)
     log, lock, t0, lanes = [], threading.Lock(), time.monotonic(), {}
 
     def seconds(i: int) -> float:
@@ -79,7 +80,6 @@ def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluatio
             return 0
         return run
 
-    host = set() if one_side else pipeline.host_steps(plan, side)
     lanes["it"] = lanes_kind(plan, needs, side, step("main"), step("side"),
                              optional=pipeline.optional_steps(plan, side), host=host)
     assert lanes["it"].run() == 0
