@@ -6,6 +6,7 @@ OmegaConf's failures into one line each and holds the rules that relate several 
 from __future__ import annotations
 
 import re
+import threading
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
@@ -30,6 +31,9 @@ def known(group: str = "") -> list[str]:
     return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
 
 
+_COMPOSE = threading.RLock()
+
+
 def load(name: str, overrides: list[str]) -> DictConfig:
     if name not in known():
         raise ConfigError(f"unknown config '{name}'; known: {', '.join(known())}")
@@ -38,7 +42,9 @@ def load(name: str, overrides: list[str]) -> DictConfig:
         if m and m.group(1) not in known("scale"):
             raise ConfigError(f"unknown scale '{m.group(1)}'; known: {', '.join(known('scale'))}")
     schema.register()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+    # Hydra's initialize/compose keep process-global state: one thread at a time (frx.prebuild
+    # loads a config beside the main lane's).
+    with _COMPOSE, initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
         try:
             cfg = compose(config_name=name, overrides=overrides)
         except Exception as e:  # hydra's and omegaconf's errors are long: one line of what to fix

@@ -481,6 +481,7 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
     damaged inputs first, skip outputs that are up to date, then run and write each manifest."""
     from frx import config, manifest
     from frx.compiled import fresh_staging_caches
+    from frx.program_time import ProgramTime, describe
 
     t0 = time.time()
     options = dict(options or {})
@@ -507,6 +508,8 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
         pending.append(job)
     if not pending:
         return
+    from frx import prebuild
+
     for job in pending:  # a stage about to run reads its inputs: a fingerprint alone will not do
         for p in job.inputs:
             if not p.exists():
@@ -515,11 +518,17 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
                                      f"read it: re-make it with `frx {_maker(p, job.run_dir)} --force "
                                      f"run_dir={job.run_dir}`")
     run = stage.function()
-    fresh_staging_caches()
-    metrics = run(pending) if stage.grouped else [run(job) for job in pending]
+    with prebuild.hold():  # a build in flight beside (frx.prebuild) finishes before caches are emptied
+        fresh_staging_caches()
+    with ProgramTime() as made:
+        metrics = run(pending) if stage.grouped else [run(job) for job in pending]
+    made = made.summary()
+    print(f"{stage.name}: {describe(made)}", flush=True)
     if not stage.tracked:
         return
     for job, m in zip(pending, metrics, strict=True):
+        if isinstance(m, dict):  # the whole stage's, where several jobs ran as one
+            m = {**m, "program_time": made}
         manifest.write(job.out, stage.name, config.select(job.cfg, list(stage.keys)), job.inputs, m,
                        time.time() - t0)
         manifest.mark_run(job.run_dir, str(job.cfg.task_name), str(job.cfg.scale_name))
@@ -543,7 +552,15 @@ def _precompile(stage: Stage, jobs: list[Job]) -> None:
     if all(fresh(j) for j in jobs):
         print(f"{stage.name} --compile-only: every output is up to date; nothing to compile")
         return
+    from frx import prebuild
+
     stamp = precompiled_stamp(stage, jobs)
+    if prebuild.building():  # the stamp says the cache has them; this process wants them in memory
+        t = time.time()
+        stage.function("precompile")(jobs)  # not fresh_staging_caches: the main thread's are in use
+        print(f"{stage.name} --compile-only: its programs built in this process in {time.time() - t:.1f}s, "
+              "for the stage to find in memory", flush=True)
+        return
     if stamp is not None and stamp.exists():
         print(f"{stage.name} --compile-only: already compiled into this machine's compilation cache "
               f"({stamp.name}); nothing to do")
@@ -656,7 +673,8 @@ def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str]
                 _stopped(name, plan, i, rc)
                 return rc, times
         return 0, times
-    return _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
+    return _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log,
+                      prebuild_with=None if isolate else run_one)
 
 
 # Both lanes' processes take GPU memory as needed, not 75 % of the card at start (XLA's
@@ -687,11 +705,25 @@ def side_prefix() -> list[str]:
     return [nice, "-n", str(SIDE_NICE)] if nice else []
 
 
-def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log):
+def prebuild_targets(plan: list[list[str]], side: set[int]) -> dict[int, int]:
+    """{main-lane training step: its --compile-only step}: the trainings frx.prebuild builds in
+    the main lane's process before they start."""
+    out = {}
+    for j, a in enumerate(plan):
+        if j in side or a[0] != "train-residual" or "--compile-only" in a:
+            continue
+        c = next((c for c, b in enumerate(plan) if b == [*a, "--compile-only"]), None)
+        if c is not None:
+            out[j] = c
+    return out
+
+
+def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log, prebuild_with=None):
     import subprocess
     import threading
 
-    from frx.lanes import Lanes
+    from frx.lanes import DONE, Lanes
+    from frx.prebuild import Prebuilder
 
     running: dict[int, subprocess.Popen] = {}
     lock = threading.Lock()
@@ -745,9 +777,33 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log)
             _say(f"{tag(i)} beside the main lane: frx {' '.join(plan[i])} failed (exit {rc}; see "
                  f"{log_of(i)}); the main lane runs it again where it is needed")
 
-    lanes = Lanes(plan, needs, side, main_step, side_step, stop_side, optional_steps(plan, side), event,
+    run_main, pre = main_step, None
+    targets = prebuild_targets(plan, side) if prebuild_with is not None else {}
+    if targets:
+        def build(j: int) -> None:
+            t = time.time()
+            rc = prebuild_with(cmd_of(targets[j]))
+            _say(f"{tag(j)} frx {' '.join(plan[j])}: its programs built in the main lane's process "
+                 f"beside step {current[0] + 1} ({time.time() - t:.1f}s, exit {rc})")
+
+        current = [0]
+        pre = Prebuilder(build, lambda j: lanes.state[targets[j]] == DONE, say=_say)
+
+        def run_main(i: int) -> int:  # the next training's programs built while step i runs
+            pre.claim(i)
+            current[0] = i
+            nxt = min((j for j in targets if j > i), default=None)
+            if nxt is not None:
+                pre.offer(nxt)
+            return main_step(i)
+
+    lanes = Lanes(plan, needs, side, run_main, side_step, stop_side, optional_steps(plan, side), event,
                   host=host)
-    rc = lanes.run()
+    try:
+        rc = lanes.run()
+    finally:
+        if pre is not None:
+            pre.close()
     times = [(" ".join(plan[i]), s) for i, s, _ in lanes.times]
     if rc != 0:
         i = next(i for i, _, lane in reversed(lanes.times) if lane == "main")

@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -93,7 +94,15 @@ def test_train_residual(run_dir, tmp_path):
         rows = (out / "curve.csv").read_text().splitlines()
         assert rows[0].startswith("iteration,stage") and len(rows) == 1 + 2  # warm-up + joint
         assert (out / "params").is_dir() and (out / "manifest.json").exists()
-        assert json.loads((out / "metrics.json").read_text())["trained_with_phases"] == [1, 2, 3]
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["trained_with_phases"] == [1, 2, 3]
+        # A fresh process traces and lowers its programs before the first iteration ends
+        # (frx.program_time), and the stage's manifest keeps the whole stage's share.
+        first = m["first_iteration"]
+        assert 0 < first["trace_s"] <= first["making_s"] <= first["wall_s"], first
+        assert first["lower_s"] > 0 and first["cache_hits"] + first["cache_misses"] > 0, first
+        whole = json.loads((out / "manifest.json").read_text())["metrics"]["program_time"]
+        assert first["making_s"] <= whole["making_s"] <= whole["wall_s"], whole
         # Under the constant reward an episode's return is its success: the two columns agree.
         for r in csv.DictReader((out / "curve.csv").open()):
             assert float(r["success_rate"]) == pytest.approx(float(r["mean_return"]), abs=1e-6), r
@@ -130,6 +139,48 @@ def _params(run_dir: Path, phase: int) -> list[np.ndarray]:
 
 def _gap(a: list[np.ndarray], b: list[np.ndarray]) -> float:
     return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
+
+
+def test_a_training_prebuilt_in_this_process_makes_no_programs_in_its_first_iteration(run_dir, tmp_path):
+    """frx.prebuild: a training's --compile-only run in a worker thread of this process (as
+    `frx reproduce --overlap`'s main lane does while the stage before it runs) leaves its
+    programs in memory: the stage's first iteration then traces and lowers next to nothing,
+    where without it the same first iteration makes them all (jax.clear_caches: a fresh
+    process's state; the persistent cache still holds every compiled program)."""
+    from frx.prebuild import Prebuilder
+
+    copy = upstream_copy(run_dir, tmp_path / "pre")
+    out = copy / "residual" / "constant" / "phase_3"
+    args = ["train-residual", "--phase", "3", "reward=constant", "scale=smoke", f"run_dir={copy}"]
+
+    def first_iteration() -> dict:
+        m = json.loads((out / "metrics.json").read_text())["first_iteration"]
+        shutil.rmtree(out)  # the next run trains from iteration 0 again
+        return m
+
+    jax.clear_caches()
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert run_cli(args) == 0
+    cold = first_iteration()
+    jax.clear_caches()
+    pre = Prebuilder(lambda j: run_cli([*args, "--compile-only"]), lambda j: True, quiet_s=0.0)
+    try:
+        pre.offer(0)
+        with contextlib.redirect_stdout(io.StringIO()) as said:
+            t = time.time()
+            while not pre.built:
+                assert time.time() - t < 600
+                time.sleep(0.1)
+            pre.claim(0)
+            assert run_cli(args) == 0
+    finally:
+        pre.close()
+    assert "built in this process" in said.getvalue()
+    warm = first_iteration()
+    assert cold["trace_s"] > 2.0 and cold["making_s"] > 3.0, cold  # the rollout alone traces for seconds
+    assert warm["trace_s"] < 0.2 * cold["trace_s"], (warm, cold)
+    assert warm["making_s"] < 0.25 * cold["making_s"], (warm, cold)
+    assert warm["wall_s"] < 0.5 * cold["wall_s"], (warm, cold)
 
 
 def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir):

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from frx import checkpoints, parallel, stopping
 from frx.errors import Stopped, TrainingDiverged
 from frx.policies.encoder import wrist_trunk_params
+from frx.program_time import ProgramTime, describe
 from frx.rl import ppo
 from frx.rl.residual_env import ResidualContext, fixed_size_bank, make_env, stack_contexts
 from frx.sim.wrench_task import WrenchTask
@@ -68,6 +69,8 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                 for m in run(task, runs[i:i + program_groups], flow, ppo_cfg, warmup_iters, iters, alpha,
                              seed, net_sizes, bank_size, shaping, checkpoint_every, contacts, program_groups,
                              compact_share)]
+    # Where the first iteration's extra seconds go (trace, lower, cache load, or else running).
+    first_it, first_s = ProgramTime().__enter__(), None
     for r in runs:
         r.out_dir.mkdir(parents=True, exist_ok=True)
     fps = [_fingerprint(ppo_cfg, warmup_iters, alpha, seed, net_sizes, bank_size, r.phase,
@@ -120,6 +123,12 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
             if seconds and j > 0:  # this invocation's first iteration includes the compiles
                 split_s.append(seconds)
             m = {key: np.asarray(v, np.float64) for key, v in m.items()}
+            if j == 0:
+                first_it.stop()
+                first_s = {**first_it.summary(), **(
+                    {"rollout_s": seconds[0], "learn_s": seconds[1]} if seconds else {})}
+                tqdm.write(f"train-residual phase {names}: start to the first iteration's end: "
+                           f"{describe(first_s)}")
             bad = [runs[g].phase + 1 for g in range(G) if active[g] and not m["finite"][g]]
             if bad:
                 kept = []
@@ -190,7 +199,8 @@ def run(task: WrenchTask, runs: list[PhaseRun], flow, ppo_cfg: ppo.PPOConfig, wa
                    "nan_resets": int(nan_total[g]), "trained_with_phases": [x.phase + 1 for x in runs],
                    # medians over this invocation's iterations after its first (all G runs' time)
                    "rollout_s_per_iteration": float(np.median([a for a, _ in split_s])) if split_s else None,
-                   "learn_s_per_iteration": float(np.median([b for _, b in split_s])) if split_s else None}
+                   "learn_s_per_iteration": float(np.median([b for _, b in split_s])) if split_s else None,
+                   "first_iteration": first_s}
         (r.out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
         out.append(metrics)
     return out
