@@ -5,6 +5,7 @@ are those measured beside other work where the note says so.
 
     PYTHONPATH=. python tools/lanes_timeline.py            # the lanes as built
     PYTHONPATH=. python tools/lanes_timeline.py --one-side # every side step in one lane (before session 42)
+    PYTHONPATH=. python tools/lanes_timeline.py --no-prebuild  # before session 43's frx.prebuild
 
 A dropped compile-only step adds its compile to the stage that needed it; an evaluation adds the
 rows of earlier evaluations that were dropped (it measures every row not yet kept).
@@ -48,11 +49,18 @@ DURATIONS = {
 # two methods unstreamed, 113 s for the last).
 EVALUATIONS = (250, 100, 100)
 SCALE = 0.004
+# What frx.prebuild takes off a main-lane training whose programs it built beforehand: the first
+# iteration's extra seconds (sessions 41-42 on the GPUs: 25-50 s; on this CPU at smoke 26 s of
+# 28.6 were making programs). Modelled, not yet measured on a GPU.
+PREBUILT_S = 30
 
 
 def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluations=EVALUATIONS,
-             scale: float = SCALE) -> tuple[float, list[tuple[str, str, float, float]]]:
-    """(end, [(stage, lane, start, end)]) in seconds of the modelled run."""
+             scale: float = SCALE, prebuild: bool = True,
+             ) -> tuple[float, list[tuple[str, str, float, float]]]:
+    """(end, [(stage, lane, start, end)]) in seconds of the modelled run. `prebuild`: the main
+    lane's trainings (pipeline.prebuild_targets) start PREBUILT_S sooner where their compile
+    finished before they started."""
     durations = durations or DURATIONS
     plan = pipeline.reproduce_plan(overlap=True)
     cfg = config.load("wrench", ["scale=paper", f"run_dir={tempfile.mkdtemp()}/run"])
@@ -60,6 +68,7 @@ def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluatio
     evals = [i for i, a in enumerate(plan) if a == ["evaluate"]]
     name = lambda i: " ".join(plan[i])  # noqa: E731
     host = set() if one_side else pipeline.host_steps(plan, side)
+    targets = pipeline.prebuild_targets(plan, side)
     log, lock, t0, lanes = [], threading.Lock(), time.monotonic(), {}
 
     def seconds(i: int) -> float:
@@ -68,7 +77,8 @@ def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluatio
             k = evals.index(i)
             return evaluations[k] + sum(evaluations[j] for j in range(k) if st[evals[j]] == DROPPED)
         compiled = [j for j, a in enumerate(plan) if name(j) == name(i) + " --compile-only"]
-        return durations[name(i)] + sum(durations[name(j)] for j in compiled if st[j] == DROPPED)
+        saved = PREBUILT_S if prebuild and i in targets and st[targets[i]] == "done" else 0
+        return durations[name(i)] + sum(durations[name(j)] for j in compiled if st[j] == DROPPED) - saved
 
     def step(lane):
         def run(i):
@@ -90,8 +100,9 @@ def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluatio
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--one-side", action="store_true", help="every side step in one lane")
+    ap.add_argument("--no-prebuild", action="store_true", help="without frx.prebuild")
     args = ap.parse_args()
-    end, log = timeline(one_side=args.one_side)
+    end, log = timeline(one_side=args.one_side, prebuild=not args.no_prebuild)
     for stage, lane, s, e in log:
         print(f"{lane:5s} {s:7.0f} {e:7.0f}  {stage}")
     print(f"end {end:.0f} s = {end / 60:.1f} min")
