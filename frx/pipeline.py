@@ -200,7 +200,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           lambda job: [f"terminals/phase_{job.k}/images.npz", f"labels/phase_{job.k}/labels.npz"]
           # the next phase's base encoder: it is the policy that sees these states
           + ([f"base/phase_{job.k + 1}/params"] if job.cfg.foresight.init == "base" else []),
-          phases="boundaries",
+          phases="boundaries", precompile="frx.stages.fit_predictor:precompile",
           help="The foresight predictor of boundary k -> k+1 from terminal images and their labels."),
     Stage("evaluate", "eval", "frx.stages.evaluate:stage",
           ("task", "camera", "eval", "residual.alpha", "gripper", "sampling"),
@@ -291,14 +291,15 @@ def reproduce_plan(n: int = K, grouped: bool = True, overlap: bool = False) -> l
     residual but the last: the foresight rows from phase k's oracle starts need only the
     residuals of phases k.. (evaluate keys each rate by those), so they are measured while
     the earlier phases train, and the last evaluation rolls out from GRASP alone. And every
-    residual run has a `--compile-only` step after the demos (its programs need no input:
-    stand-ins of the same shapes), which the side lane runs from the start, while the demos are
-    collected and the bases train: ~1-5 minutes of compiling per run that is then off the
-    critical path. Where `grouped`, with `overlap` the last phase's constant residual trains
-    alone in the main lane (Algorithm 1 starts from it) and the earlier phases' as one program
-    in the side lane (only the evaluations read them): one residual at 512 envs leaves most of
-    the GPU idle (session 37, H200: 2.0-2.4 s an iteration alone, 4.81 s for three grouped), so
-    the labels of boundary K-1 start after one run's training instead of three's."""
+    residual run, labelling and predictor fit has a `--compile-only` step after the demos (its
+    programs need no input: stand-ins of the same shapes), which the side lane runs from the
+    start, while the demos are collected and the bases train: ~1-5 minutes of compiling per run
+    that is then off the critical path. Where `grouped`, with `overlap` the last phase's
+    constant residual trains alone in the main lane (Algorithm 1 starts from it) and the
+    earlier phases' as one program in the side lane (only the evaluations read them): one
+    residual at 512 envs leaves most of the GPU idle (session 37, H200: 2.0-2.4 s an iteration
+    alone, 4.81 s for three grouped), so the labels of boundary K-1 start after one run's
+    training instead of three's."""
     phases = lambda ks: ["train-residual", "--phase", ",".join(map(str, ks)), "reward=constant"]  # noqa: E731
     if not grouped:
         constant = [Node("train-residual", k, "constant").args() for k in range(1, n + 1)]
@@ -313,8 +314,9 @@ def reproduce_plan(n: int = K, grouped: bool = True, overlap: bool = False) -> l
             backward.append(["evaluate"])
     plan = ([node.args() for node in UPSTREAM] + constant + [["evaluate"]]
             + backward + [["evaluate"], ["report"]])
-    if overlap:  # every residual run's and labelling's programs compiled beside train-base, in order
-        plan[1:1] = [[*a, "--compile-only"] for a in plan if a[0] in ("train-residual", "label-rollouts")]
+    if overlap:  # every residual run's, labelling's and fit's programs compiled beside train-base, in order
+        plan[1:1] = [[*a, "--compile-only"] for a in plan
+                     if a[0] in ("train-residual", "label-rollouts", "fit-predictor")]
     return plan
 
 
@@ -557,7 +559,11 @@ def _precompile(stage: Stage, jobs: list[Job]) -> None:
     stamp = precompiled_stamp(stage, jobs)
     if prebuild.building():  # the stamp says the cache has them; this process wants them in memory
         t = time.time()
-        stage.function("precompile")(jobs)  # not fresh_staging_caches: the main thread's are in use
+        # Lowered as a fresh process lowers them (the compile-only's modules: read back, not
+        # compiled again). The main thread is making no program now (frx.prebuild waits for
+        # that), and its compiled ones stay callable.
+        fresh_staging_caches()
+        stage.function("precompile")(jobs)
         print(f"{stage.name} --compile-only: its programs built in this process in {time.time() - t:.1f}s, "
               "for the stage to find in memory", flush=True)
         return

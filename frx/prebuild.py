@@ -14,9 +14,11 @@ stage start's `fresh_staging_caches`) while the stage before it does GPU work.
 A build starts only once the training's host-lane compile is done (it then reads the compiled
 programs back instead of compiling beside the main lane on its cores) and only while the main
 thread has made no program for `quiet_s` (frx.program_time.quiet_for): two threads tracing at
-once take turns on the GIL, and the main lane's own tracing would wait for the worker's. A stage
-start in the main thread waits for a build in flight before it empties the tracing caches
-(`hold`), so a build never has its caches emptied under it.
+once take turns on the GIL, and the main lane's own tracing would wait for the worker's. A build
+empties the tracing caches first, as every stage start does (`fresh_staging_caches`: its modules
+are then the host-lane compile's, read back, not compiled again), and a stage start in the main
+thread waits for a build in flight before it empties them (`hold`), so no build has its caches
+emptied under it.
 """
 
 from __future__ import annotations
@@ -33,8 +35,8 @@ _hold = threading.Lock()  # held by a build in flight
 
 
 def building() -> bool:
-    """Whether this thread is running a prebuild (its --compile-only skips the on-disk stamp,
-    which says only that the persistent cache has the programs, and leaves the caches alone)."""
+    """Whether this thread is running a prebuild (its --compile-only builds the programs even
+where the on-disk stamp says the persistent cache has them: the point is this process's memory)."""
     return bool(getattr(_state, "building", False))
 
 

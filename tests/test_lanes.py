@@ -193,13 +193,15 @@ def test_with_overlap_every_residual_run_is_compiled_beside_train_base_before_it
     cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
     needs, side = pipeline.plan_needs(plan, cfg), pipeline.side_steps(plan)
     base = plan.index(["train-base"])
-    for stage in ("train-residual", "label-rollouts"):  # the PPO runs and the labels' rollouts
+    fits_pre = []
+    for stage in ("fit-predictor", "train-residual", "label-rollouts"):  # fits, PPO runs, labels' rollouts
         runs = [i for i, a in enumerate(plan) if a[0] == stage and "--compile-only" not in a]
         pre = [i for i, a in enumerate(plan) if a[0] == stage and "--compile-only" in a]
         assert [plan[i][:-1] for i in pre] == [plan[i] for i in runs]  # one each, in their order
         assert all(i < base and needs[i] == set() and i in side for i in pre)  # no input: from the start
         assert all(p in needs[r] for p, r in zip(pre, runs, strict=True))
         assert pipeline.step_outputs(plan[pre[0]]) == []
+        fits_pre = fits_pre or pre
     labels_pre = pre
     pre = [i for i, a in enumerate(plan) if a[0] == "train-residual" and "--compile-only" in a]
     # The side lane takes its steps in the order the main lane needs them: the constant
@@ -210,7 +212,8 @@ def test_with_overlap_every_residual_run_is_compiled_beside_train_base_before_it
     term2, term1 = (plan.index(["collect-terminals", "--phase", str(k)]) for k in (2, 1))
     const12 = plan.index(["train-residual", "--phase", "1,2", "reward=constant"])
     assert [plan[i][:3] for i in pre] == [["train-residual", "--phase", p] for p in ("3", "1,2", "2", "1")]
-    assert order[:9] == [pre[0], labels_pre[0], term2, pre[2], labels_pre[1], term1, pre[3], pre[1], const12]
+    assert order[:11] == [pre[0], labels_pre[0], term2, fits_pre[0], pre[2], labels_pre[1], term1,
+                          fits_pre[1], pre[3], pre[1], const12]
 
 
 def test_with_overlap_algorithm1_starts_after_the_last_phases_residual_alone(tmp_path):
@@ -285,8 +288,9 @@ def test_compiles_run_in_a_host_lane_of_their_own_in_the_order_their_stages_can_
     order = Lanes(plan, needs, side, lambda i: 0, lambda i: 0, host=host)._host_order
     assert [" ".join(plan[i][:4]) for i in order] == [
         "train-residual --phase 3 reward=constant", "train-residual --phase 1,2 reward=constant",
-        "label-rollouts --phase 2 --compile-only", "train-residual --phase 2 reward=foresight",
-        "label-rollouts --phase 1 --compile-only", "train-residual --phase 1 reward=foresight"]
+        "label-rollouts --phase 2 --compile-only", "fit-predictor --phase 2 --compile-only",
+        "train-residual --phase 2 reward=foresight", "label-rollouts --phase 1 --compile-only",
+        "fit-predictor --phase 1 --compile-only", "train-residual --phase 1 reward=foresight"]
     seconds = [0.02] * len(plan)
     term2 = plan.index(["collect-terminals", "--phase", "2"])
     seconds[term2] = 0.4

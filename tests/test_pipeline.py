@@ -657,6 +657,45 @@ def test_label_compile_only_lowers_the_program_the_stage_then_runs(run_dir, tmp_
     assert seen["starts compile-only"] == seen["starts stage"]
 
 
+def test_fit_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_path, monkeypatch):
+    """`fit-predictor --compile-only` (beside collect-demos in `frx reproduce --overlap`), from an
+    empty run directory, lowers the training epoch, the validation NLL and the scoring programs
+    the stage then runs on boundary 2's terminal images and labels: the same modules, so the
+    stage reads them back from the persistent cache. The images are an argument of the programs
+    (closed over, they were constants of the module: another run's images, another program)."""
+    from frx.foresight import predictor
+
+    seen: dict[str, dict[str, str]] = {}
+    now = {}
+
+    class Jax:  # jax, but every jitted function's module recorded when it is first called
+        def __getattr__(self, name):
+            return getattr(jax, name)
+
+        def jit(self, fn):
+            compiled = jax.jit(fn)
+
+            def call(*args):
+                seen.setdefault(now["who"], {}).setdefault(
+                    getattr(fn, "__name__", "?"), compiled.lower(*args).as_text())
+                return compiled(*args)
+            return call
+
+    monkeypatch.setattr(predictor, "jax", Jax())
+    empty_dir = _unused_dir(tmp_path)
+    empty_dir.mkdir()
+    stage_dir = tmp_path / "stage"
+    shutil.copytree(run_dir, stage_dir)
+    for now["who"], extra, d in (("compile-only", ["--compile-only"], empty_dir),
+                                 ("stage", ["--force"], stage_dir)):
+        with contextlib.redirect_stdout(io.StringIO()):
+            assert run_cli(["fit-predictor", "--phase", "2", *extra, "scale=smoke", f"run_dir={d}"]) == 0
+    assert list(empty_dir.rglob("*")) == []
+    assert set(seen["stage"]) == {"epoch", "nll", "<lambda>"}, seen["stage"].keys()
+    # Equal although the stand-ins are zeros: no image is a constant of a module.
+    assert seen["compile-only"] == seen["stage"]
+
+
 def test_evaluate(run_dir, tmp_path):
     r = _frx("evaluate", f"run_dir={run_dir}")
     m = json.loads((run_dir / "eval" / "metrics.json").read_text())

@@ -32,6 +32,8 @@ DURATIONS = {
     "train-residual --phase 2 reward=foresight --compile-only": 100,  # s42 H200: 176 beside its stage
     "label-rollouts --phase 1 --compile-only": 80,  # s42 H200: 87
     "train-residual --phase 1 reward=foresight --compile-only": 97,  # s42 H200
+    "fit-predictor --phase 2 --compile-only": 20,  # not measured: a guess at a CNN epoch's compile
+    "fit-predictor --phase 1 --compile-only": 5,  # the same programs: read back
     "train-residual --phase 3 reward=constant": 240,  # 85 its x ~2.4 s + ~35 s first iteration
     "train-residual --phase 1,2 reward=constant": 500,  # s42 H200: ~5.3 s an iteration beside
     "collect-terminals --phase 2": 100,  # s37 H200: 89

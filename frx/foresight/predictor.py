@@ -74,21 +74,24 @@ def fit(net: ForesightPredictor, params, images: dict, kappa: np.ndarray, k_rep:
     splits = split_indices(len(kappa), cfg.split, seed)
     tx = optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)
     opt = tx.init(params)
+    # The data is an argument of the programs, not a constant of them: closed over, the images
+    # (63 MB at paper scale) were embedded in both modules, which then took seconds to lower and
+    # compile and never matched the persistent cache's entries of another run (new images).
     data = {"images": {v: jp.asarray(images[v]) for v in VIEWS}, "kappa": jp.asarray(kappa, jp.float32)}
     tr = splits["train"]
     n_batches = max(1, len(tr) // cfg.batch)
 
-    def loss_fn(p, idx):
+    def loss_fn(p, data, idx):
         logits = net.apply(p, {v: data["images"][v][idx] for v in VIEWS})
         return binomial_nll(logits, data["kappa"][idx], k_rep) / idx.shape[0]
 
     @jax.jit
-    def epoch(params, opt, key, train_idx):
+    def epoch(params, opt, key, train_idx, data):
         order = jax.random.permutation(key, train_idx)[: n_batches * cfg.batch].reshape(n_batches, -1)
 
         def step(carry, idx):
             p, o = carry
-            loss, g = jax.value_and_grad(loss_fn)(p, idx)
+            loss, g = jax.value_and_grad(loss_fn)(p, data, idx)
             upd, o = tx.update(g, o, p)
             return (optax.apply_updates(p, upd), o), loss
 
@@ -96,16 +99,16 @@ def fit(net: ForesightPredictor, params, images: dict, kappa: np.ndarray, k_rep:
         return params, opt, losses.mean()
 
     @jax.jit
-    def nll(params, idx):
-        return loss_fn(params, idx)
+    def nll(params, idx, data):
+        return loss_fn(params, data, idx)
 
     key = jax.random.PRNGKey(seed)
     best, best_val, curve = params, np.inf, []
     val_idx = jp.asarray(splits["val"] if len(splits["val"]) else tr)
     for e in range(cfg.epochs):
         key, k = jax.random.split(key)
-        params, opt, train_loss = epoch(params, opt, k, jp.asarray(tr))
-        val = float(nll(params, val_idx))
+        params, opt, train_loss = epoch(params, opt, k, jp.asarray(tr), data)
+        val = float(nll(params, val_idx, data))
         curve.append({"epoch": e, "train_nll": float(train_loss), "val_nll": val})
         if val < best_val:
             best, best_val = params, val

@@ -91,6 +91,25 @@ def load(run_dir: Path, k: int, like):
     return checkpoints.load(pdir / "params", like)
 
 
+def precompile(jobs: list) -> None:
+    """`frx fit-predictor --compile-only` (frx.pipeline): the training and scoring programs
+    `stage(job)` runs, on stand-ins of its inputs' shapes (foresight.terminals states of zero
+    images and labels: the data is an argument of the programs, not part of them), one epoch
+    run, so they are in the persistent compilation cache when the labels arrive. Reads nothing
+    of the run dir."""
+    from frx import build
+
+    for job in jobs:
+        cfg, f = job.cfg, job.cfg.foresight
+        h, w, n = int(cfg.camera.height), int(cfg.camera.width), int(f.terminals)
+        images = {v: np.zeros((n, h, w, 3), np.uint8) for v in VIEWS}
+        net = build.predictor(cfg)
+        params = init_params(net, images, None, int(cfg.seed))
+        params, info = fit(net, params, images, np.zeros(n, np.float32), int(f.k_rep),
+                           FitConfig(epochs=1, batch=int(f.fit_batch), lr=float(f.lr)), int(cfg.seed))
+        held_out_quality(net, params, images, np.zeros(n, np.float32), int(f.k_rep), info["split"]["test"])
+
+
 def stage(job) -> dict:
     """`frx fit-predictor` (frx.pipeline): the manifest keeps the held-out quality."""
     from frx import build
