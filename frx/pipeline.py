@@ -712,11 +712,11 @@ def side_prefix() -> list[str]:
 
 
 def prebuild_targets(plan: list[list[str]], side: set[int]) -> dict[int, int]:
-    """{main-lane training step: its --compile-only step}: the trainings frx.prebuild builds in
-    the main lane's process before they start."""
+    """{main-lane step: its --compile-only step}: the trainings and labellings frx.prebuild
+    builds in the main lane's process before they start."""
     out = {}
     for j, a in enumerate(plan):
-        if j in side or a[0] != "train-residual" or "--compile-only" in a:
+        if j in side or a[0] not in ("train-residual", "label-rollouts") or "--compile-only" in a:
             continue
         c = next((c for c, b in enumerate(plan) if b == [*a, "--compile-only"]), None)
         if c is not None:

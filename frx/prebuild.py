@@ -1,5 +1,5 @@
-"""Builds the next main-lane training's programs inside `frx reproduce`'s own process while the
-stage before it runs, so that training's first iteration finds them in memory (issue 17).
+"""Builds the next main-lane training's or labelling's programs inside `frx reproduce`'s own
+process while the stage before it runs, so that stage finds them in memory (issue 17).
 
 Why: `frx reproduce --overlap` compiles every residual run beside the main lane (the host lane,
 `--compile-only`), but into the persistent compilation cache only: the main lane, one process,
@@ -7,9 +7,11 @@ still traces and lowers each run's programs and reads them back when the run sta
 a PPO run's first iteration took 25-50 s more than the rest on the GPUs (sessions 41-42), and on
 this project's 2-core CPU a smoke `train-residual` spent 27.5 of its 31.1 s making programs (trace
 17.7, lower 5.6, cache read 4.2; frx.program_time). Three of them are on Algorithm 1's critical
-path. Here a worker thread runs a training's `--compile-only` in this process (its programs run
-once on stand-ins, which leaves them in JAX's in-process caches, that stay callable across the
-stage start's `fresh_staging_caches`) while the stage before it does GPU work.
+path, and so are both labellings (a smoke label-rollouts: 18.2 of 24.2 s). Here a worker thread
+runs the stage's `--compile-only` in this process while the stage before it does GPU work: a
+training's programs run once on stand-ins, which leaves them in JAX's dispatch caches (they stay
+callable across the stage start's `fresh_staging_caches`); a labelling's are compiled ahead of
+time and kept with their functions (frx.aot).
 
 A build starts only once the training's host-lane compile is done (it then reads the compiled
 programs back instead of compiling beside the main lane on its cores) and only while the main

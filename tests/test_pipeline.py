@@ -696,6 +696,53 @@ def test_fit_compile_only_lowers_the_programs_the_stage_then_runs(run_dir, tmp_p
     assert seen["compile-only"] == seen["stage"]
 
 
+def test_a_labelling_prebuilt_in_this_process_finds_its_programs_kept(run_dir, tmp_path):
+    """frx.prebuild + frx.aot: `label-rollouts --compile-only` compiles its programs ahead of
+    time, which fills none of JAX's dispatch caches; run in a worker thread of this process it
+    keeps the executables with the rollout functions (frx.aot), so the stage after it traces
+    and lowers next to nothing, where without it the same stage traces its stream again."""
+    from frx.prebuild import Prebuilder
+    from frx.stages import evaluate as ev
+    from frx.stages import label_rollouts
+
+    copy = tmp_path / "labels"
+    shutil.copytree(run_dir, copy)
+    out = copy / "labels" / "phase_2"
+    args = ["label-rollouts", "--phase", "2", "scale=smoke", f"run_dir={copy}"]
+
+    def fresh() -> None:  # this process as a fresh one finds it (the persistent cache aside)
+        jax.clear_caches()
+        for f in (ev.make_stream, ev.make_rollout, label_rollouts._starts):
+            f.cache_clear()
+        shutil.rmtree(out)
+
+    def made() -> dict:
+        return json.loads((out / "manifest.json").read_text())["metrics"]["program_time"]
+
+    fresh()
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert run_cli(args) == 0
+    cold, labels = made(), np.load(out / "labels.npz")["kappa"]
+    fresh()
+    pre = Prebuilder(lambda j: run_cli([*args, "--compile-only"]), lambda j: True, quiet_s=0.0)
+    try:
+        pre.offer(0)
+        with contextlib.redirect_stdout(io.StringIO()):
+            t = time.time()
+            while not pre.built:
+                assert time.time() - t < 600
+                time.sleep(0.1)
+            pre.claim(0)
+            assert run_cli(args) == 0
+    finally:
+        pre.close()
+    warm = made()
+    assert np.array_equal(np.load(out / "labels.npz")["kappa"], labels)  # the same labels
+    assert cold["trace_s"] > 2.0, cold
+    assert warm["trace_s"] < 0.2 * cold["trace_s"], (warm, cold)
+    assert warm["making_s"] < 0.3 * cold["making_s"], (warm, cold)
+
+
 def test_evaluate(run_dir, tmp_path):
     r = _frx("evaluate", f"run_dir={run_dir}")
     m = json.loads((run_dir / "eval" / "metrics.json").read_text())

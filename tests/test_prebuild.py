@@ -20,6 +20,7 @@ def test_paper_plan_prebuilds_the_three_trainings_on_algorithm1s_critical_path()
     side = pipeline.side_steps(plan)
     targets = pipeline.prebuild_targets(plan, side)
     assert sorted(" ".join(plan[j]) for j in targets) == [
+        "label-rollouts --phase 1", "label-rollouts --phase 2",
         "train-residual --phase 1 reward=foresight", "train-residual --phase 2 reward=foresight",
         "train-residual --phase 3 reward=constant"]
     for j, c in targets.items():

@@ -18,6 +18,7 @@ import jax.numpy as jp
 import numpy as np
 
 from frx import compact, parallel
+from frx.aot import AheadOfTime
 from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.networks import ActorCritic
@@ -159,7 +160,7 @@ def make_rollout(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: in
         final, *_, reached, boundary, _, _ = jax.lax.while_loop(cond, body, init)
         return Outcome(final, reached, boundary)
 
-    return rollout
+    return AheadOfTime(rollout)  # frx.aot: what --compile-only builds, kept for this process
 
 
 def _rows(mask: jax.Array):
@@ -241,7 +242,7 @@ def make_stream(task: WrenchTask, policy, net: ActorCritic, alpha: float, n: int
 
         return jax.lax.while_loop(cond, body, init)[10]
 
-    return stream
+    return AheadOfTime(stream)
 
 
 def padded_bank(bank: dict) -> tuple[dict, jax.Array]:

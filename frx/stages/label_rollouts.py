@@ -14,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from frx import parallel
+from frx.aot import AheadOfTime, compile_ahead
 from frx.batches import Kept
 from frx.sim import state_io
 from frx.sim.wrench_task import WrenchTask
@@ -32,7 +33,7 @@ def _starts(task: WrenchTask):
         # Independent futures: each copy gets its own RNG key (policy sampling, resets).
         return jax.vmap(lambda st: task.begin_phase(st, phase))(s.replace(key=keys))
 
-    return starts
+    return AheadOfTime(starts)
 
 
 def run(task: WrenchTask, make_rollout, method, terminals: dict, next_phase: int, k_rep: int,
@@ -142,11 +143,11 @@ def precompile(jobs: list) -> None:
         rows = {name: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype)
                 for name, x in state_io.fields(reset).items()}
         key = jax.random.PRNGKey(0)
-        _starts(task).lower(rows, jp.asarray(k), key).compile()  # the starts of all N episodes too
+        compile_ahead(_starts(task), rows, jp.asarray(k), key)  # the starts of all N episodes too
         starts = jax.eval_shape(_starts(task), rows, jp.asarray(k), key)
         streamed = bool(f.label_stream)
         program = stream_factory(cfg, task)(batch) if streamed else rollout_factory(cfg, task)(size)
-        program.lower(method, starts, key).compile()
+        compile_ahead(program, method, starts, key)
 
 
 def stage(job) -> dict:
