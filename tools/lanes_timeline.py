@@ -55,6 +55,8 @@ SCALE = 0.004
 # iteration's extra seconds (sessions 41-42 on the GPUs: 25-50 s; on this CPU at smoke 26 s of
 # 28.6 were making programs). Modelled, not yet measured on a GPU.
 PREBUILT_S = 30
+# ... and off a labelling (this CPU at smoke: 18.2 of 24.2 s making programs, 12.6 s tracing).
+PREBUILT_LABELS_S = 15
 
 
 def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluations=EVALUATIONS,
@@ -79,7 +81,9 @@ def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluatio
             k = evals.index(i)
             return evaluations[k] + sum(evaluations[j] for j in range(k) if st[evals[j]] == DROPPED)
         compiled = [j for j, a in enumerate(plan) if name(j) == name(i) + " --compile-only"]
-        saved = PREBUILT_S if prebuild and i in targets and st[targets[i]] == "done" else 0
+        saved = 0
+        if prebuild and i in targets and st[targets[i]] == "done":
+            saved = PREBUILT_LABELS_S if plan[i][0] == "label-rollouts" else PREBUILT_S
         return durations[name(i)] + sum(durations[name(j)] for j in compiled if st[j] == DROPPED) - saved
 
     def step(lane):
