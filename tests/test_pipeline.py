@@ -145,23 +145,14 @@ def test_a_training_prebuilt_in_this_process_makes_no_programs_in_its_first_iter
     """frx.prebuild: a training's --compile-only run in a worker thread of this process (as
     `frx reproduce --overlap`'s main lane does while the stage before it runs) leaves its
     programs in memory: the stage's first iteration then traces and lowers next to nothing,
-    where without it the same first iteration makes them all (jax.clear_caches: a fresh
-    process's state; the persistent cache still holds every compiled program)."""
+    where the build itself (from jax.clear_caches: a fresh process's state; the persistent
+    cache still holds every compiled program) made them all (session 43, this CPU: 28.6 s from
+    the stage's start to its first iteration's end without the build, 2.7 s after it)."""
     from frx.prebuild import Prebuilder
 
     copy = upstream_copy(run_dir, tmp_path / "pre")
     out = copy / "residual" / "constant" / "phase_3"
     args = ["train-residual", "--phase", "3", "reward=constant", "scale=smoke", f"run_dir={copy}"]
-
-    def first_iteration() -> dict:
-        m = json.loads((out / "metrics.json").read_text())["first_iteration"]
-        shutil.rmtree(out)  # the next run trains from iteration 0 again
-        return m
-
-    jax.clear_caches()
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert run_cli(args) == 0
-    cold = first_iteration()
     jax.clear_caches()
     pre = Prebuilder(lambda j: run_cli([*args, "--compile-only"]), lambda j: True, quiet_s=0.0)
     try:
@@ -176,11 +167,11 @@ def test_a_training_prebuilt_in_this_process_makes_no_programs_in_its_first_iter
     finally:
         pre.close()
     assert "built in this process" in said.getvalue()
-    warm = first_iteration()
-    assert cold["trace_s"] > 2.0 and cold["making_s"] > 3.0, cold  # the rollout alone traces for seconds
-    assert warm["trace_s"] < 0.2 * cold["trace_s"], (warm, cold)
-    assert warm["making_s"] < 0.25 * cold["making_s"], (warm, cold)
-    assert warm["wall_s"] < 0.5 * cold["wall_s"], (warm, cold)
+    built_s = pre.built[0][1]
+    first = json.loads((out / "metrics.json").read_text())["first_iteration"]
+    assert built_s > 3.0  # the rollout alone traces for seconds
+    assert first["trace_s"] < 0.1 * built_s and first["making_s"] < 0.15 * built_s, (first, built_s)
+    assert first["wall_s"] < 0.4 * built_s, (first, built_s)
 
 
 def test_grouped_residual_env_gives_each_phase_its_own_starts_base_and_keys(run_dir):
@@ -700,7 +691,8 @@ def test_a_labelling_prebuilt_in_this_process_finds_its_programs_kept(run_dir, t
     """frx.prebuild + frx.aot: `label-rollouts --compile-only` compiles its programs ahead of
     time, which fills none of JAX's dispatch caches; run in a worker thread of this process it
     keeps the executables with the rollout functions (frx.aot), so the stage after it traces
-    and lowers next to nothing, where without it the same stage traces its stream again."""
+    and lowers next to nothing (without the kept executables it would trace its rollout again:
+    session 43, this CPU: 12.6 s of tracing against 1.1), and labels as before."""
     from frx.prebuild import Prebuilder
     from frx.stages import evaluate as ev
     from frx.stages import label_rollouts
@@ -708,22 +700,12 @@ def test_a_labelling_prebuilt_in_this_process_finds_its_programs_kept(run_dir, t
     copy = tmp_path / "labels"
     shutil.copytree(run_dir, copy)
     out = copy / "labels" / "phase_2"
+    before = np.load(out / "labels.npz")["kappa"]
     args = ["label-rollouts", "--phase", "2", "scale=smoke", f"run_dir={copy}"]
-
-    def fresh() -> None:  # this process as a fresh one finds it (the persistent cache aside)
-        jax.clear_caches()
-        for f in (ev.make_stream, ev.make_rollout, label_rollouts._starts):
-            f.cache_clear()
-        shutil.rmtree(out)
-
-    def made() -> dict:
-        return json.loads((out / "manifest.json").read_text())["metrics"]["program_time"]
-
-    fresh()
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert run_cli(args) == 0
-    cold, labels = made(), np.load(out / "labels.npz")["kappa"]
-    fresh()
+    jax.clear_caches()  # this process as a fresh one finds it (the persistent cache aside)
+    for f in (ev.make_stream, ev.make_rollout, label_rollouts._starts):
+        f.cache_clear()
+    shutil.rmtree(out)
     pre = Prebuilder(lambda j: run_cli([*args, "--compile-only"]), lambda j: True, quiet_s=0.0)
     try:
         pre.offer(0)
@@ -736,11 +718,11 @@ def test_a_labelling_prebuilt_in_this_process_finds_its_programs_kept(run_dir, t
             assert run_cli(args) == 0
     finally:
         pre.close()
-    warm = made()
-    assert np.array_equal(np.load(out / "labels.npz")["kappa"], labels)  # the same labels
-    assert cold["trace_s"] > 2.0, cold
-    assert warm["trace_s"] < 0.2 * cold["trace_s"], (warm, cold)
-    assert warm["making_s"] < 0.3 * cold["making_s"], (warm, cold)
+    made = json.loads((out / "manifest.json").read_text())["metrics"]["program_time"]
+    built_s = pre.built[0][1]
+    assert np.array_equal(np.load(out / "labels.npz")["kappa"], before)  # the same labels
+    assert built_s > 3.0
+    assert made["trace_s"] < 0.15 * built_s and made["making_s"] < 0.25 * built_s, (made, built_s)
 
 
 def test_evaluate(run_dir, tmp_path):
