@@ -349,3 +349,51 @@ def test_a_host_lane_process_writes_its_own_log(tmp_path, capsys):
     assert f"--compile-only (output: {compile_log})" in out
     assert f"--compile-only failed (exit 2; see {compile_log})" in out
     assert [s for s, _ in times].count("label-rollouts --phase 9 --compile-only") == 1
+
+
+def test_the_main_lane_builds_its_next_training_beside_the_stage_before(tmp_path, monkeypatch):
+    """frx.prebuild wired into `frx reproduce --overlap`'s main lane: once the host lane's
+    compile of a main-lane training is done, that training's --compile-only runs in a worker
+    thread of the main process while the stage before it runs, and the training starts after
+    that build (never beside it). The side processes are stand-ins here (no subprocess)."""
+    import subprocess
+    import threading
+
+    from frx import prebuild
+
+    monkeypatch.setattr(prebuild.program_time, "quiet_for", lambda but=None: 1e9)
+
+    class Done:  # a side process that finished at once
+        def __init__(self, *a, **k):
+            pass
+
+        def wait(self):
+            return 0
+
+        def poll(self):
+            return 0
+
+    monkeypatch.setattr(subprocess, "Popen", Done)
+    train = ["train-residual", "--phase", "3", "reward=constant"]
+    plan = [["collect-demos"], [*train, "--compile-only"], ["train-base"], train, ["report"]]
+    needs = [set(), set(), {0}, {1, 2}, {3}]
+    main_thread, events = threading.get_ident(), []
+
+    def run_one(cmd):
+        me = (tuple(cmd), threading.get_ident() == main_thread, prebuild.building())
+        events.append(("start", *me, time.monotonic()))
+        time.sleep(0.6 if cmd[0] == "train-base" else 0.2)
+        events.append(("end", *me, time.monotonic()))
+        return 0
+
+    rc, _ = pipeline.run_plan("reproduce", plan, "wrench", ["scale=smoke", f"run_dir={tmp_path}"], False,
+                              False, False, run_one, needs=needs, side_log=tmp_path / "side.log")
+    assert rc == 0
+    builds = [e for e in events if "--compile-only" in e[1]]
+    assert len(builds) == 2 and all(not e[2] and e[3] for e in builds)  # one build, in the worker
+    (_, _, _, _, built_from), (_, _, _, _, built_to) = builds
+    main = {(w, c[0]): t for w, c, in_main, _, t in events if in_main}
+    assert set(main) == {(w, s) for w in ("start", "end") for s in ("collect-demos", "train-base",
+                                                                     "train-residual", "report")}
+    assert built_to <= main["start", "train-residual"]  # the training waited for its build
+    assert built_from < main["end", "train-base"]  # which ran beside an earlier stage
