@@ -141,19 +141,11 @@ def _gap(a: list[np.ndarray], b: list[np.ndarray]) -> float:
     return max(float(np.abs(x - y).max()) for x, y in zip(a, b, strict=True))
 
 
-def test_a_training_prebuilt_in_this_process_makes_no_programs_in_its_first_iteration(run_dir, tmp_path):
-    """frx.prebuild: a training's --compile-only run in a worker thread of this process (as
-    `frx reproduce --overlap`'s main lane does while the stage before it runs) leaves its
-    programs in memory: the stage's first iteration then traces and lowers next to nothing,
-    where the build itself (from jax.clear_caches: a fresh process's state; the persistent
-    cache still holds every compiled program) made them all (session 43, this CPU: 28.6 s from
-    the stage's start to its first iteration's end without the build, 2.7 s after it)."""
+def _prebuilt_then_run(args: list[str]) -> tuple[str, float]:
+    """`args`' --compile-only in a frx.prebuild worker of this process, then the stage itself
+    in this thread (as reproduce's main lane runs them): (what they printed, the build's s)."""
     from frx.prebuild import Prebuilder
 
-    copy = upstream_copy(run_dir, tmp_path / "pre")
-    out = copy / "residual" / "constant" / "phase_3"
-    args = ["train-residual", "--phase", "3", "reward=constant", "scale=smoke", f"run_dir={copy}"]
-    jax.clear_caches()
     pre = Prebuilder(lambda j: run_cli([*args, "--compile-only"]), lambda j: True, quiet_s=0.0)
     try:
         pre.offer(0)
@@ -166,8 +158,22 @@ def test_a_training_prebuilt_in_this_process_makes_no_programs_in_its_first_iter
             assert run_cli(args) == 0
     finally:
         pre.close()
-    assert "built in this process" in said.getvalue()
-    built_s = pre.built[0][1]
+    return said.getvalue(), pre.built[0][1]
+
+
+def test_a_training_prebuilt_in_this_process_makes_no_programs_in_its_first_iteration(run_dir, tmp_path):
+    """frx.prebuild: a training's --compile-only run in a worker thread of this process (as
+    `frx reproduce --overlap`'s main lane does while the stage before it runs) leaves its
+    programs in memory: the stage's first iteration then traces and lowers next to nothing,
+    where the build itself (from jax.clear_caches: a fresh process's state; the persistent
+    cache still holds every compiled program) made them all (session 43, this CPU: 28.6 s from
+    the stage's start to its first iteration's end without the build, 2.7 s after it)."""
+    copy = upstream_copy(run_dir, tmp_path / "pre")
+    out = copy / "residual" / "constant" / "phase_3"
+    args = ["train-residual", "--phase", "3", "reward=constant", "scale=smoke", f"run_dir={copy}"]
+    jax.clear_caches()
+    said, built_s = _prebuilt_then_run(args)
+    assert "built in this process" in said
     first = json.loads((out / "metrics.json").read_text())["first_iteration"]
     assert built_s > 3.0  # the rollout alone traces for seconds
     assert first["trace_s"] < 0.1 * built_s and first["making_s"] < 0.15 * built_s, (first, built_s)
@@ -693,7 +699,6 @@ def test_a_labelling_prebuilt_in_this_process_finds_its_programs_kept(run_dir, t
     keeps the executables with the rollout functions (frx.aot), so the stage after it traces
     and lowers next to nothing (without the kept executables it would trace its rollout again:
     session 43, this CPU: 12.6 s of tracing against 1.1), and labels as before."""
-    from frx.prebuild import Prebuilder
     from frx.stages import evaluate as ev
     from frx.stages import label_rollouts
 
@@ -706,20 +711,8 @@ def test_a_labelling_prebuilt_in_this_process_finds_its_programs_kept(run_dir, t
     for f in (ev.make_stream, ev.make_rollout, label_rollouts._starts):
         f.cache_clear()
     shutil.rmtree(out)
-    pre = Prebuilder(lambda j: run_cli([*args, "--compile-only"]), lambda j: True, quiet_s=0.0)
-    try:
-        pre.offer(0)
-        with contextlib.redirect_stdout(io.StringIO()):
-            t = time.time()
-            while not pre.built:
-                assert time.time() - t < 600
-                time.sleep(0.1)
-            pre.claim(0)
-            assert run_cli(args) == 0
-    finally:
-        pre.close()
+    _, built_s = _prebuilt_then_run(args)
     made = json.loads((out / "manifest.json").read_text())["metrics"]["program_time"]
-    built_s = pre.built[0][1]
     assert np.array_equal(np.load(out / "labels.npz")["kappa"], before)  # the same labels
     assert built_s > 3.0
     assert made["trace_s"] < 0.15 * built_s and made["making_s"] < 0.25 * built_s, (made, built_s)
