@@ -481,7 +481,7 @@ def _check_phase(job: Job) -> None:
 def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None = None) -> None:
     """Run `stage` once per config (one per phase asked for): refuse bad requests and missing or
     damaged inputs first, skip outputs that are up to date, then run and write each manifest."""
-    from frx import config, manifest
+    from frx import config, manifest, prebuild
     from frx.compiled import fresh_staging_caches
     from frx.program_time import ProgramTime, describe
 
@@ -510,8 +510,6 @@ def execute(stage: Stage, cfgs: list, force: bool = False, options: dict | None 
         pending.append(job)
     if not pending:
         return
-    from frx import prebuild
-
     for job in pending:  # a stage about to run reads its inputs: a fingerprint alone will not do
         for p in job.inputs:
             if not p.exists():
@@ -556,7 +554,6 @@ def _precompile(stage: Stage, jobs: list[Job]) -> None:
         return
     from frx import prebuild
 
-    stamp = precompiled_stamp(stage, jobs)
     if prebuild.building():  # the stamp says the cache has them; this process wants them in memory
         t = time.time()
         # Lowered as a fresh process lowers them (the compile-only's modules: read back, not
@@ -567,6 +564,7 @@ def _precompile(stage: Stage, jobs: list[Job]) -> None:
         print(f"{stage.name} --compile-only: its programs built in this process in {time.time() - t:.1f}s, "
               "for the stage to find in memory", flush=True)
         return
+    stamp = precompiled_stamp(stage, jobs)
     if stamp is not None and stamp.exists():
         print(f"{stage.name} --compile-only: already compiled into this machine's compilation cache "
               f"({stamp.name}); nothing to do")
@@ -786,13 +784,14 @@ def _run_lanes(name, plan, needs, side, cmd_of, tag, main_step, clock, side_log,
     run_main, pre = main_step, None
     targets = prebuild_targets(plan, side) if prebuild_with is not None else {}
     if targets:
+        current = [0]  # the main-lane step running now
+
         def build(j: int) -> None:
             t = time.time()
             rc = prebuild_with(cmd_of(targets[j]))
             _say(f"{tag(j)} frx {' '.join(plan[j])}: its programs built in the main lane's process "
                  f"beside step {current[0] + 1} ({time.time() - t:.1f}s, exit {rc})")
 
-        current = [0]
         pre = Prebuilder(build, lambda j: lanes.state[targets[j]] == DONE, say=_say)
 
         def run_main(i: int) -> int:  # the next training's programs built while step i runs

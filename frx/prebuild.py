@@ -60,16 +60,14 @@ class Prebuilder:
         self._offered: int | None = None
         self._running: int | None = None
         self._closed = False
-        self._done: set[int] = set()
         self.built: list[tuple[int, float]] = []  # (step, seconds) of the builds that finished
-        self._main = threading.get_ident()
         program_time.track()
         self._thread = threading.Thread(target=self._work, daemon=True, name="frx-prebuild")
         self._thread.start()
 
     def offer(self, i: int) -> None:
         with self._cond:
-            if self._running != i and i not in self._done:
+            if self._running != i and all(b != i for b, _ in self.built):
                 self._offered = i
             self._cond.notify_all()
 
@@ -108,7 +106,6 @@ class Prebuilder:
                     finally:
                         _state.building = False
                 self.built.append((i, time.time() - t))
-                self._done.add(i)
             except BaseException:  # the stage then builds its own: slower, never wrong
                 self._say(f"prebuild of step {i + 1} failed (the stage builds its own):\n"
                           + traceback.format_exc(limit=3))
