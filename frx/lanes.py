@@ -66,11 +66,14 @@ class Lanes:
                                 for j, n in enumerate(self.needs) if i in n], default=len(self.plan))
         self._side_order = sorted(self.side, key=lambda i: (first_use[i], i))
         # The host lane: each compile when its stage could start but for it (the latest of the
-        # stage's other needs that is no compile), earliest first.
+        # stage's other needs that is no compile), earliest first. A side need's place in the
+        # plan says nothing of when it ends (the earlier phases' training beside runs for most
+        # of the run): it counts as ending where the main lane first waits for it.
         host = self.host & self.side
 
         def runnable(u: int) -> int:
-            return max((j for j in self.needs[u] if j not in host), default=-1)
+            return max((first_use[j] if j in self.side else j for j in self.needs[u] if j not in host),
+                       default=-1)
         ready = {i: min((runnable(u) for u, n in enumerate(self.needs) if i in n), default=len(self.plan))
                  for i in host}
         self._host_order = sorted(host, key=lambda i: (ready[i], first_use[i], i))

@@ -204,7 +204,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           help="The foresight predictor of boundary k -> k+1 from terminal images and their labels."),
     Stage("evaluate", "eval", "frx.stages.evaluate:stage",
           ("task", "camera", "eval", "residual.alpha", "gripper", "sampling"),
-          _evaluate_reads,
+          _evaluate_reads, precompile="frx.stages.evaluate:precompile",
           help="Success of each method at every granularity (E episodes x S seeds, mean +- std), and the "
                "predictors' mean score on each method's GRASP and INSERT terminal states."),
     Stage("report", "report", "frx.stages.report:stage", reads=lambda job: ["eval/metrics.json"],
@@ -314,10 +314,18 @@ def reproduce_plan(n: int = K, grouped: bool = True, overlap: bool = False) -> l
             backward.append(["evaluate"])
     plan = ([node.args() for node in UPSTREAM] + constant + [["evaluate"]]
             + backward + [["evaluate"], ["report"]])
-    if overlap:  # every residual run's, labelling's and fit's programs compiled beside train-base, in order
-        plan[1:1] = [[*a, "--compile-only"] for a in plan
-                     if a[0] in ("train-residual", "label-rollouts", "fit-predictor")]
+    if overlap:  # every residual run's, labelling's, fit's and evaluation's programs compiled beside, once
+        compiles = []
+        for a in plan:
+            if a[0] in COMPILED_AHEAD and [*a, "--compile-only"] not in compiles:
+                compiles.append([*a, "--compile-only"])
+        plan[1:1] = compiles
     return plan
+
+
+# The stages `frx reproduce --overlap` compiles ahead, in the host lane (every evaluation runs
+# the same programs: one compile-only serves them all).
+COMPILED_AHEAD = ("train-residual", "label-rollouts", "fit-predictor", "evaluate")
 
 
 def owner(path: Path, run_dir: Path) -> str | None:
@@ -547,13 +555,16 @@ def _precompile(stage: Stage, jobs: list[Job]) -> None:
         _check_phase(job)
         if stage.check:
             stage.check(job)
-    fresh = lambda j: all(p.exists() for p in j.inputs) and manifest.is_fresh(  # noqa: E731
-        j.out, stage.name, config.select(j.cfg, list(stage.keys)), j.inputs)
-    if all(fresh(j) for j in jobs):
-        print(f"{stage.name} --compile-only: every output is up to date; nothing to compile")
-        return
     from frx import prebuild
 
+    fresh = lambda j: all(p.exists() for p in j.inputs) and manifest.is_fresh(  # noqa: E731
+        j.out, stage.name, config.select(j.cfg, list(stage.keys)), j.inputs)
+    # A prebuild is for a step the main lane runs next, with inputs a stage still running will
+    # add (the last evaluation's: phase 1's foresight residual), so what is on disk now may
+    # look up to date to it.
+    if not prebuild.building() and all(fresh(j) for j in jobs):
+        print(f"{stage.name} --compile-only: every output is up to date; nothing to compile")
+        return
     if prebuild.building():  # the stamp says the cache has them; this process wants them in memory
         t = time.time()
         # Lowered as a fresh process lowers them (the compile-only's modules: read back, not
@@ -709,12 +720,17 @@ def side_prefix() -> list[str]:
     return [nice, "-n", str(SIDE_NICE)] if nice else []
 
 
+# The main-lane stages whose programs frx.prebuild builds ahead (a fit's programs are small and
+# read back in seconds: session 43).
+PREBUILT = ("train-residual", "label-rollouts", "evaluate")
+
+
 def prebuild_targets(plan: list[list[str]], side: set[int]) -> dict[int, int]:
-    """{main-lane step: its --compile-only step}: the trainings and labellings frx.prebuild
-    builds in the main lane's process before they start."""
+    """{main-lane step: its --compile-only step}: the trainings, labellings and the last
+    evaluation, whose programs frx.prebuild builds in the main lane's process before they start."""
     out = {}
     for j, a in enumerate(plan):
-        if j in side or a[0] not in ("train-residual", "label-rollouts") or "--compile-only" in a:
+        if j in side or a[0] not in PREBUILT or "--compile-only" in a:
             continue
         c = next((c for c, b in enumerate(plan) if b == [*a, "--compile-only"]), None)
         if c is not None:

@@ -203,6 +203,11 @@ def test_with_overlap_every_residual_run_is_compiled_beside_train_base_before_it
         assert pipeline.step_outputs(plan[pre[0]]) == []
         fits_pre = fits_pre or pre
     labels_pre = pre
+    # Every evaluation runs the same programs: one compile-only, which the first one waits for.
+    evals = [i for i, a in enumerate(plan) if a == ["evaluate"]]
+    eval_pre = [i for i, a in enumerate(plan) if a == ["evaluate", "--compile-only"]]
+    assert len(eval_pre) == 1 and eval_pre[0] < base and needs[eval_pre[0]] == set() and eval_pre[0] in side
+    assert [i for i, n in enumerate(needs) if eval_pre[0] in n] == evals[:1]
     pre = [i for i, a in enumerate(plan) if a[0] == "train-residual" and "--compile-only" in a]
     # The side lane takes its steps in the order the main lane needs them: the constant
     # residuals' programs first, each terminal collection before the labels that read it.
@@ -212,8 +217,8 @@ def test_with_overlap_every_residual_run_is_compiled_beside_train_base_before_it
     term2, term1 = (plan.index(["collect-terminals", "--phase", str(k)]) for k in (2, 1))
     const12 = plan.index(["train-residual", "--phase", "1,2", "reward=constant"])
     assert [plan[i][:3] for i in pre] == [["train-residual", "--phase", p] for p in ("3", "1,2", "2", "1")]
-    assert order[:11] == [pre[0], labels_pre[0], term2, fits_pre[0], pre[2], labels_pre[1], term1,
-                          fits_pre[1], pre[3], pre[1], const12]
+    assert order[:12] == [pre[0], labels_pre[0], term2, fits_pre[0], pre[2], labels_pre[1], term1,
+                          fits_pre[1], pre[3], pre[1], eval_pre[0], const12]
 
 
 def test_with_overlap_algorithm1_starts_after_the_last_phases_residual_alone(tmp_path):
@@ -278,8 +283,9 @@ def test_the_main_lane_runs_a_side_step_it_needs_before_the_side_lane_starts_it(
 
 def test_compiles_run_in_a_host_lane_of_their_own_in_the_order_their_stages_can_start(tmp_path):
     """The --compile-only steps take the host lane: each program compiles when its stage could
-    otherwise start (the earlier phases' constant residual from train-base on: second, not last),
-    and a compile runs while the side lane collects terminal states."""
+    otherwise start (the earlier phases' constant residual from train-base on: second, not last;
+    the evaluations' last, since the first evaluation waits for that training, the longest step
+    beside), and a compile runs while the side lane collects terminal states."""
     plan = pipeline.reproduce_plan(overlap=True)
     cfg = config.load("wrench", ["scale=smoke", f"run_dir={tmp_path / 'run'}"])
     needs, side = pipeline.plan_needs(plan, cfg), pipeline.side_steps(plan)
@@ -290,7 +296,8 @@ def test_compiles_run_in_a_host_lane_of_their_own_in_the_order_their_stages_can_
         "train-residual --phase 3 reward=constant", "train-residual --phase 1,2 reward=constant",
         "label-rollouts --phase 2 --compile-only", "fit-predictor --phase 2 --compile-only",
         "train-residual --phase 2 reward=foresight", "label-rollouts --phase 1 --compile-only",
-        "fit-predictor --phase 1 --compile-only", "train-residual --phase 1 reward=foresight"]
+        "fit-predictor --phase 1 --compile-only", "train-residual --phase 1 reward=foresight",
+        "evaluate --compile-only"]
     seconds = [0.02] * len(plan)
     term2 = plan.index(["collect-terminals", "--phase", "2"])
     seconds[term2] = 0.4

@@ -719,7 +719,19 @@ def test_a_labelling_prebuilt_in_this_process_finds_its_programs_kept(run_dir, t
 
 
 def test_evaluate(run_dir, tmp_path):
-    r = _frx("evaluate", f"run_dir={run_dir}")
+    """Run as `frx reproduce --overlap`'s main lane runs its last evaluation: its
+    --compile-only first, in a frx.prebuild worker of this process (from jax.clear_caches: a
+    fresh process's state), which keeps the rollout stream's executable (frx.aot) and runs the
+    starts' and Table III's programs once, so the stage itself makes next to no program."""
+    from frx.stages import evaluate as ev
+
+    jax.clear_caches()
+    for f in (ev.make_stream, ev.make_rollout, ev.renderer, ev.scorer):
+        f.cache_clear()
+    said, built_s = _prebuilt_then_run(["evaluate", "scale=smoke", f"run_dir={run_dir}"])
+    made = json.loads((run_dir / "eval" / "manifest.json").read_text())["metrics"]["program_time"]
+    assert "built in this process" in said and built_s > 3.0
+    assert made["trace_s"] < 0.15 * built_s and made["making_s"] < 0.25 * built_s, (made, built_s)
     m = json.loads((run_dir / "eval" / "metrics.json").read_text())
     assert set(m["success"]) == {"base_e2e", "base_chained", "residual", "foresight"}
     assert set(m["success"]["base_chained"]) == {"grasp", "insert", "rotate", "grasp_insert",
@@ -729,7 +741,7 @@ def test_evaluate(run_dir, tmp_path):
             assert 0.0 <= mean <= 1.0 and std >= 0.0 and len(per_seed) == 1
     # Table III: the predictors scored the terminal states of every chained method.
     assert set(m["terminal_score"]) == {"base_chained", "residual", "foresight"}
-    assert "| foresight |" in r.stdout and "Table III" in r.stdout
+    assert "| foresight |" in said and "Table III" in said
     # Each (method, granularity) result was kept as it landed; a re-run measures nothing again.
     kept = json.loads((run_dir / "eval" / "partial.json").read_text())
     spent = kept.pop("_elapsed_s")  # what the invocations so far took: a cut call's time is kept

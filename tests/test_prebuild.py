@@ -15,16 +15,17 @@ def _wait(pred, timeout=5.0):
         time.sleep(0.01)
 
 
-def test_paper_plan_prebuilds_the_three_trainings_on_algorithm1s_critical_path():
+def test_paper_plan_prebuilds_the_trainings_labellings_and_evaluation_on_algorithm1s_critical_path():
     plan = pipeline.reproduce_plan(overlap=True)
     side = pipeline.side_steps(plan)
     targets = pipeline.prebuild_targets(plan, side)
     assert sorted(" ".join(plan[j]) for j in targets) == [
-        "label-rollouts --phase 1", "label-rollouts --phase 2",
+        "evaluate", "label-rollouts --phase 1", "label-rollouts --phase 2",
         "train-residual --phase 1 reward=foresight", "train-residual --phase 2 reward=foresight",
         "train-residual --phase 3 reward=constant"]
     for j, c in targets.items():
         assert plan[c] == [*plan[j], "--compile-only"] and c in side and j not in side
+    assert [j for j, a in enumerate(plan) if a == ["evaluate"]][-1] in targets  # the last one alone
     assert not pipeline.prebuild_targets(pipeline.reproduce_plan(), set())  # no compiles: none
 
 

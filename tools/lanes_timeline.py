@@ -34,6 +34,7 @@ DURATIONS = {
     "train-residual --phase 1 reward=foresight --compile-only": 97,  # s42 H200
     "fit-predictor --phase 2 --compile-only": 20,  # not measured: a guess at a CNN epoch's compile
     "fit-predictor --phase 1 --compile-only": 5,  # the same programs: read back
+    "evaluate --compile-only": 75,  # not measured: the label stream's (s42 H200: 87) is alike
     "train-residual --phase 3 reward=constant": 240,  # 85 its x ~2.4 s + ~35 s first iteration
     "train-residual --phase 1,2 reward=constant": 500,  # s42 H200: ~5.3 s an iteration beside
     "collect-terminals --phase 2": 100,  # s37 H200: 89
@@ -50,6 +51,9 @@ DURATIONS = {
 # from INSERT and ROTATE starts, the GRASP-first foresight rows (s37 H200: 281 s for the first
 # two methods unstreamed, 113 s for the last).
 EVALUATIONS = (250, 100, 100)
+# What the first evaluation's own compile cost (s37 H200: ~55 s per evaluation program), off it
+# where the host lane compiled its programs first (evaluate --compile-only).
+EVAL_COMPILE_S = 55
 SCALE = 0.004
 # What frx.prebuild takes off a main-lane training whose programs it built beforehand: the first
 # iteration's extra seconds (sessions 41-42 on the GPUs: 25-50 s; on this CPU at smoke 26 s of
@@ -57,6 +61,8 @@ SCALE = 0.004
 PREBUILT_S = 30
 # ... and off a labelling (this CPU at smoke: 18.2 of 24.2 s making programs, 12.6 s tracing).
 PREBUILT_LABELS_S = 15
+# ... and off the last evaluation (this CPU at smoke: 24.0 of 34.6 s making programs, 17.8 tracing).
+PREBUILT_EVAL_S = 15
 
 
 def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluations=EVALUATIONS,
@@ -79,7 +85,12 @@ def timeline(lanes_kind=Lanes, one_side: bool = False, durations=None, evaluatio
         st = lanes["it"].state
         if i in evals:
             k = evals.index(i)
-            return evaluations[k] + sum(evaluations[j] for j in range(k) if st[evals[j]] == DROPPED)
+            s = evaluations[k] + sum(evaluations[j] for j in range(k) if st[evals[j]] == DROPPED)
+            ahead = [j for j, a in enumerate(plan) if a == ["evaluate", "--compile-only"]]
+            if ahead and st[ahead[0]] == "done":
+                s -= EVAL_COMPILE_S if k == 0 else 0
+                s -= PREBUILT_EVAL_S if prebuild and i in targets else 0
+            return s
         compiled = [j for j, a in enumerate(plan) if name(j) == name(i) + " --compile-only"]
         saved = 0
         if prebuild and i in targets and st[targets[i]] == "done":

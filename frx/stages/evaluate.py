@@ -18,7 +18,7 @@ import jax.numpy as jp
 import numpy as np
 
 from frx import compact, parallel
-from frx.aot import AheadOfTime
+from frx.aot import AheadOfTime, compile_ahead
 from frx.policies import base as base_lib
 from frx.policies.encoder import frozen_wrist_features
 from frx.rl.networks import ActorCritic
@@ -269,6 +269,14 @@ def renderer(task: WrenchTask):
     return jax.jit(jax.vmap(task.images))
 
 
+@functools.cache  # one jitted function per predictor net: a prebuilt call (precompile) is found again
+def scorer(net_p):
+    """jit(predictor params, images) -> p_phi of each image pair (Table III's scores)."""
+    from frx.stages import fit_predictor
+
+    return jax.jit(fit_predictor.shaping(net_p))
+
+
 def _starts(task: WrenchTask, banks: dict, first: int, last: int, episodes: int, seeds: int,
             key_offset: int = EVAL_SEED_OFFSET):
     """E x S start states, seed-major: seed s's episodes come from its own evaluation key.
@@ -308,18 +316,24 @@ def rollout_plan(granularities: list[str]) -> dict[int, int]:
     return plan
 
 
-def _streamed_outcomes(stream, method: Method, starts: list, pool: int, key) -> list:
-    """Every plan row's episodes (starts: one EnvState [E x S] per row) through one stream of
-    `pool` episodes: the rows' in order, then finished stand-ins (done from the start: each
-    takes a slot for one step), so every call runs one program whatever the rows; one
-    Outcome per row back."""
-    n = [int(st.phase.shape[0]) for st in starts]
-    pad = pool - sum(n)
+def _pooled(starts: list, pool: int):
+    """The plan rows' episodes (one EnvState [E x S] per row) in order, then finished stand-ins
+    (done from the start: each takes a slot for one step) up to `pool` episodes, so every
+    stream runs one program whatever the rows."""
+    n = sum(int(st.phase.shape[0]) for st in starts)
+    pad = pool - n
     if pad < 0:
-        raise ValueError(f"{sum(n)} episodes do not fit a stream of {pool}")
+        raise ValueError(f"{n} episodes do not fit a stream of {pool}")
     filler = jax.tree.map(lambda x: jp.repeat(x[:1], pad, axis=0), starts[0])
     filler = filler.replace(done=jp.ones(pad, bool))
-    res = stream(method, jax.tree.map(lambda *x: jp.concatenate(x), *starts, filler), key)
+    return jax.tree.map(lambda *x: jp.concatenate(x), *starts, filler)
+
+
+def _streamed_outcomes(stream, method: Method, starts: list, pool: int, key) -> list:
+    """Every plan row's episodes (starts: one EnvState [E x S] per row) through one stream of
+    `pool` episodes (`_pooled`); one Outcome per row back."""
+    n = [int(st.phase.shape[0]) for st in starts]
+    res = stream(method, _pooled(starts, pool), key)
     cut = np.cumsum([0, *n])
     return [jax.tree.map(lambda x, a=a, b=b: x[a:b], res) for a, b in zip(cut[:-1], cut[1:], strict=True)]
 
@@ -422,6 +436,7 @@ def residual_net(lstm=(256, 256), mlp=(512, 256, 128), init_log_std: float = -0.
                        init_log_std=float(init_log_std))
 
 
+@functools.cache  # a structure, traced once per process: every residual restore needs it
 def residual_params_like(task: WrenchTask, net: ActorCritic):
     """A parameter tree of the residual's structure, to restore checkpoints onto."""
     h, w = task.camera_config.height // 8, task.camera_config.width // 8
@@ -446,6 +461,49 @@ def eval_bank_prefix(run_dir: Path) -> str:
     from frx.pipeline import PHASES, bank_prefix
 
     return bank_prefix(run_dir, "eval", PHASES[1:])
+
+
+def precompile(jobs: list) -> None:
+    """`frx evaluate --compile-only` (frx.pipeline): the programs `stage(job)` runs, built on
+    stand-ins of their inputs: the rollout (every method's stream of E x S slots with
+    eval.stream, else the batch rollout of E x S envs) compiled ahead of time for a zero method
+    (bases and residuals are inputs of the program, not part of it) and start states made as
+    the stage makes them from reset-structured banks; the start samplers, and Table III's
+    restore, render and predictor score, run once at E x S. Reads nothing of the run dir, so
+    `frx reproduce --overlap` runs it in the host lane: the first evaluation waits for the
+    earlier phases' training, the longest step beside the main lane, and its rollout program
+    (~55 s of compile per evaluation program on the H200, session 37) is then off that lane."""
+    from frx import build
+    from frx.stages.fit_predictor import params_like
+    from frx.stages.methods import chained, zero_residual
+    from frx.stages.train_base import make_policy, variables_like
+    from frx.stages.train_residual import stand_in_bank, zeros_like_tree
+
+    job = jobs[0]
+    cfg, task = job.cfg, job.task
+    flow = build.flow_config(cfg)
+    policy, net = make_policy(flow), build.residual_net(cfg)
+    episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
+    n, alpha, share = episodes * seeds, float(cfg.residual.alpha), float(cfg.compact_share)
+    base = zeros_like_tree(variables_like(task, flow))
+    method = chained([base] * 4, (zero_residual(task, net),) * 3, task, net)
+    # The held-out banks' size where collect-demos makes them (their padded rows shape the
+    # sampler's program), else the training banks'.
+    rows = int(cfg.demos.heldout) or int(cfg.demos.episodes)
+    banks = {ph: stand_in_bank(task, max(8, rows)) for ph in (INSERT, ROTATE)}
+    plan = sorted(rollout_plan(list(GRANULARITIES)).items())
+    starts = [_starts(task, banks, first, last, episodes, seeds) for first, last in plan]
+    key = jax.random.PRNGKey(0)
+    if bool(cfg.eval.stream):
+        compile_ahead(make_stream(task, policy, net, alpha, n, share), method,
+                      _pooled(starts, len(plan) * n), key)
+    else:
+        compile_ahead(make_rollout(task, policy, net, alpha, n, share), method,
+                      parallel.shard_envs(starts[0], n), key)
+    net_p = build.predictor(cfg)
+    pp = zeros_like_tree(params_like(net_p, int(cfg.camera.height), int(cfg.camera.width)))
+    arrays = state_io.to_arrays(starts[0])  # as a terminal file is loaded back: numpy arrays
+    jax.block_until_ready(scorer(net_p)(pp, renderer(task)(state_io.restore(task, arrays))))
 
 
 def stage(job) -> dict:
@@ -513,12 +571,12 @@ def stage(job) -> dict:
               "that need them")
     # Table III: the boundary predictors score each method's terminal states where they exist.
     net_p, scorers = build.predictor(cfg), {}
-    images = renderer(task)
+    images, score = renderer(task), scorer(net_p)
     for k, gran in zip((1, 2), SCORED_GRANULARITIES, strict=True):
         if made(run_dir / "predictor" / f"phase_{k}" / "params"):
             like = fit_predictor.params_like(net_p, int(cfg.camera.height), int(cfg.camera.width))
-            pp, f = fit_predictor.load(run_dir, k, like), jax.jit(fit_predictor.shaping(net_p))
-            scorers[gran] = lambda final, pp=pp, f=f: f(pp, images(final))
+            pp = fit_predictor.load(run_dir, k, like)
+            scorers[gran] = lambda final, pp=pp: score(pp, images(final))
     # Each (method, granularity) success rate is kept as soon as it is measured, keyed by the
     # config and the artifacts that granularity's rollout depends on (the bases, the residuals of
     # the phases it spans), so a re-run after a pre-emption (or after more residuals were

@@ -65,6 +65,7 @@ def load_data(run_dir: Path, k: int) -> tuple[dict, np.ndarray, int]:
         return images, z["kappa"].astype(np.float32), int(z["k_rep"])
 
 
+@functools.cache  # a structure, traced once per process: every predictor restore needs it
 def params_like(net: ForesightPredictor, height: int, width: int):
     img = jp.zeros((1, height, width, 3), jp.uint8)
     return jax.eval_shape(net.init, jax.random.PRNGKey(0), {v: img for v in VIEWS})

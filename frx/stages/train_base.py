@@ -461,6 +461,7 @@ def load_policy(task: WrenchTask, flow: FlowConfig, path: Path, which: str = "pa
     return policy, checkpoints.load(path / which, variables_like(task, flow))
 
 
+@functools.cache  # a structure, traced once per process: every base restore needs it (~0.4 s a trace)
 def variables_like(task: WrenchTask, flow: FlowConfig):
     """The structure (shapes and dtypes, no values) of a base policy's saved variables."""
     hw = (1, task.camera_config.height, task.camera_config.width, 3)
