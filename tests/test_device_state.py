@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 import tarfile
+import time
 from pathlib import Path
 
 import pytest
@@ -247,6 +248,7 @@ def _driver_repo(tmp_path: Path) -> tuple[Path, Path]:
     shutil.copy(ROOT / "tools/gpu_session.sh", repo / "tools")
     shutil.copy(ROOT / "tools/device_state.py", repo / "tools")
     shutil.copy(ROOT / "tools/ab_table.py", repo / "tools")
+    shutil.copy(ROOT / "tools/gpu_sampler.py", repo / "tools")
     (repo / ".device/site").mkdir(parents=True)
     (repo / ".device/site/.ok").write_text("")
     return repo, tmp_path / "home"
@@ -290,6 +292,10 @@ def test_gpu_session_runs_only_run_dir_free_steps_until_every_seed_part_came(tmp
     again = subprocess.run(["bash", "tools/gpu_session.sh"], cwd=repo, env=env,
                            capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "seeded run dir" not in again.stdout, again.stdout
+    # The driver's background sampler (tools/gpu_sampler.py) ends with it: none outlives a call.
+    time.sleep(0.5)
+    left = subprocess.run(["pgrep", "-f", f"{dev}/res/gpu_samples.tsv"], capture_output=True, text=True)
+    assert left.stdout.strip() == "", left.stdout
     here = ds.inventory(dev)
     assert here.pop(ds.DELTA_FILE)[0] == 0  # nothing to send: an empty record of it
     assert here == ds.inventory(home)

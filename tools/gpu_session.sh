@@ -115,6 +115,11 @@ if [ "${MPS:-0}" = 1 ] && [ -z "${CUDA_MPS_PIPE_DIRECTORY:-}" ]; then
   fi
 fi
 echo "${FRX_COMMIT:-unknown}" > "$DEV/res/commit.txt"
+# The card's and the host's load every 5 s for the whole call (res/gpu_samples.tsv): whether a
+# stage slowed beside another found the GPU full or its own host thread short of CPU.
+python3 tools/gpu_sampler.py "$DEV/res/gpu_samples.tsv" --every 5 > /dev/null 2>&1 &
+SAMPLER=$!
+trap 'kill $SAMPLER 2> /dev/null' EXIT
 frx() { python3 -m frx.cli "$@" 2>&1 | grep -v -i warp; }
 # Everything small a stage writes (metrics, curves, tables, plots), not checkpoints or banks.
 pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
