@@ -158,6 +158,67 @@ def test_merge_replaces_units_whole_keeps_home_files_and_refuses_missing_parts(t
     assert ds.delta(device, ds.read_list(dev / "home.list")) == []
 
 
+def _contents(run: Path, unit: str) -> dict[str, str] | None:
+    """{file: md5} of one unit (None where absent), left-out files aside."""
+    d = run / unit
+    if not d.exists():
+        return None
+    return {str(f.relative_to(d)): hashlib.md5(f.read_bytes()).hexdigest() for f in sorted(d.rglob("*"))
+            if f.is_file() and not ds._excluded(run.parent, f.relative_to(run.parent))}
+
+
+def test_salvage_merges_the_whole_units_the_parts_present_hold_and_never_half_a_unit(tmp_path):
+    """`merge --salvage`: the device sent all of run/ (no home.list carried) and left its later
+    parts out. Whatever prefix of the parts came, each unit at home is after it either home's
+    own or the device's, never a mix; more parts merge more units; all of them merge as
+    `merge` does."""
+    home, dev = tmp_path / "home", tmp_path / "dev"
+    _run_dir(home)
+    device = tmp_path / "device"
+    _unpack(ds.seed(home, dev, first=10**9, each=10**9), device)
+    run = device / "run"
+    (run / "base/phase_1/params/d/aa11").unlink()
+    (run / "base/phase_1/params/d/ee55").write_bytes(os.urandom(40_000))
+    (run / "demos/start_grasp.npz").write_bytes(os.urandom(40_000))
+    (run / "eval/partial.json").write_bytes(b'{"a": 2}')
+    (run / "residual/constant/phase_2/params/d").mkdir(parents=True)
+    (run / "residual/constant/phase_2/params/d/ff66").write_bytes(os.urandom(40_000))
+    (run / "residual/constant/phase_2/manifest.json").write_bytes(b"{}")
+    out = tmp_path / "out"
+    _pack_units(device, ["run"], out)
+    parts = sorted(out.glob("state.tar.gz.part-*"))
+    assert len(parts) >= 8
+    units = ["base", "demos", "eval", "residual/constant/phase_1", "residual/constant/phase_2"]
+    theirs = {u: _contents(run, u) for u in units}
+    mine = {u: _contents(home / "run", u) for u in units}
+    assert all(theirs[u] != mine[u] for u in units if u != "residual/constant/phase_1")
+    merged_before = -1
+    for k in range(1, len(parts) + 1):
+        h = tmp_path / f"home{k}"
+        shutil.copytree(home, h)
+        got = tmp_path / f"got{k}"
+        got.mkdir()
+        shutil.copy(out / "state.parts", got)
+        for p in parts[:k]:
+            shutil.copy(p, got)
+        merged, cut = ds.salvage(h, got)
+        assert (cut is None) == (k == len(parts))
+        now = {u: _contents(h / "run", u) for u in units}
+        for u in units:
+            assert now[u] in (mine[u], theirs[u]), (k, u, cut)
+        n = sum(now[u] == theirs[u] != mine[u] for u in units)
+        assert n >= merged_before
+        merged_before = n
+    assert n == 4  # every changed unit came with every part
+    assert (h / "run/demos/demos.npz").exists() and (h / "run/base/ckpt/state").exists()
+    # Nothing there at all: refused, home untouched.
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    shutil.copy(out / "state.parts", empty)
+    with pytest.raises(SystemExit, match="nothing to salvage"):
+        ds.salvage(home, empty)
+
+
 def test_an_unfinished_stage_checkpoint_ships_within_the_budget_and_resumes_elsewhere(tmp_path):
     """A PPO run cut at a call's end leaves its checkpoint (no manifest beside it yet): it ships,
     newest first, while the state stays within the budget, is replaced whole at home, rides in

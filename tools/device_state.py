@@ -9,6 +9,8 @@ back at most ~64 MiB, while a paper-scale run directory is ~80 MB compressed (se
     python tools/device_state.py delta --root .device --home-list .device/home.list
     # at home: a call's returned parts merged into the home run directory
     python tools/device_state.py merge --home runs/gpu --parts <files_at>
+    # ... or, parts left out, the whole units the ones present hold
+    python tools/device_state.py merge --home runs/gpu --parts <files_at> --salvage
     # at home: the run directory kept in a git ref outside every branch, and back
     python tools/device_state.py stash --home runs/gpu
     python tools/device_state.py unstash --home runs/gpu
@@ -30,7 +32,11 @@ Three ideas, each because of one limit:
   machine resumes from: it ships as a unit of its own (`delta --budget`: newest first, while the
   state stays within what a call brings back) and rides in the next seed.
 - **Never half a state.** `merge` refuses parts that are not all there (the device dropped
-  some: its return limit), and extracts into a scratch folder before touching home.
+  some: its return limit), and extracts into a scratch folder before touching home. `merge
+  --salvage` takes what they hold: the parts present from the first on start one gzip stream,
+  every tar member before the cut is whole, and only the unit the cut falls in is dropped
+  (session 44: two calls' states of 69 and 107 MB, parts e-g left out, held every finished
+  stage but the bases, which home had).
 - **Home can be fresh too.** The run directory is ignored by git, and session 36 found this
   machine fresh: the paper-scale run dir of sessions 31-33 (tens of GPU minutes) was gone while
   the repository's .git had come through whole. `stash` writes what `seed` would send (the
@@ -49,6 +55,7 @@ import subprocess
 import sys
 import tarfile
 import tempfile
+import zlib
 from pathlib import Path
 
 PART = 15_000_000  # bytes a part (the device returns files up to 16 MiB)
@@ -259,6 +266,47 @@ def merge(home: Path, parts_dir: Path, dev: Path | None = None) -> list[str]:
     return merge_blob(home, b"".join((parts_dir / n).read_bytes() for n, _ in names), dev)
 
 
+def salvage(home: Path, parts_dir: Path, dev: Path | None = None) -> tuple[list[str], str | None]:
+    """`merge`, where the device left parts out (a state bigger than a call brings back): the
+    parts present from the first on are the start of one gzip stream, so every tar member that
+    ends before the cut is whole. Tar writes a folder's files together, so the only unit the cut
+    can leave part-made is the one it falls in: that unit is dropped (home keeps its own copy)
+    along with the member cut. Returns (what was merged, the member at the cut or None)."""
+    names = [line.split() for line in (parts_dir / "state.parts").read_text().splitlines() if line.strip()]
+    present = []
+    for n, size in names:
+        if not (parts_dir / n).is_file() or (parts_dir / n).stat().st_size != int(size):
+            break
+        present.append(n)
+    if len(present) == len(names):
+        return merge(home, parts_dir, dev), None
+    if not present:
+        raise SystemExit(f"device_state: error: {names[0][0]} missing in {parts_dir}: nothing to salvage")
+    blob = b"".join((parts_dir / n).read_bytes() for n in present)
+    home.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=home) as tmp:
+        tmp, cut = Path(tmp), None
+        try:
+            with tarfile.open(fileobj=io.BytesIO(blob), mode="r|gz") as tar:
+                for member in tar:
+                    cut = member.name  # the last one read: whole only if the stream goes on past it
+                    tar.extract(member, tmp, filter="tar")
+        except (EOFError, tarfile.ReadError, zlib.error, OSError):
+            pass
+        else:
+            cut = None  # the parts present held the whole stream after all
+        if cut is not None:
+            rel = Path(cut)
+            if not (tmp / rel).is_dir():
+                (tmp / rel).unlink(missing_ok=True)
+            for a in reversed(list(rel.parents)[:-2]):  # outermost first, below run/
+                if (home / a / "manifest.json").is_file() or (tmp / a / "manifest.json").is_file() \
+                        or a.name == CKPT:
+                    shutil.rmtree(tmp / a, ignore_errors=True)
+                    break
+        return _merge_tree(home, tmp, dev), cut
+
+
 def merge_blob(home: Path, blob: bytes, dev: Path | None = None) -> list[str]:
     """A whole state (tar.gz bytes) into home, as `merge` does with a complete set of parts."""
     home.mkdir(parents=True, exist_ok=True)
@@ -266,34 +314,39 @@ def merge_blob(home: Path, blob: bytes, dev: Path | None = None) -> list[str]:
         tmp = Path(tmp)
         with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as tar:
             tar.extractall(tmp, filter="tar")
-        merged = []
-        units = sorted({str(p.parent.relative_to(tmp)) for p in tmp.glob("run/**/manifest.json")}
-                       | {str(p.relative_to(tmp)) for p in tmp.glob(f"run/**/{CKPT}") if p.is_dir()})
-        units = [u for u in units if not any(u.startswith(o + "/") for o in units)]  # outermost
-        for u in units:
-            dst, aside = home / u, tmp / ".kept" / u
-            # The home copy's left-out files (demos.npz, checkpoints) are kept: the device did
-            # not send them, so their absence from the delta does not make them stale.
-            if dst.exists():
-                for f in [f for f in dst.rglob("*") if f.is_file() and _excluded(home, f.relative_to(home))]:
-                    (aside / f.relative_to(dst)).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.move(str(f), str(aside / f.relative_to(dst)))
-            shutil.rmtree(dst, ignore_errors=True)
+        return _merge_tree(home, tmp, dev)
+
+
+def _merge_tree(home: Path, tmp: Path, dev: Path | None) -> list[str]:
+    """An extracted state (tmp/run/...) into home: units replaced whole, lone files copied."""
+    merged = []
+    units = sorted({str(p.parent.relative_to(tmp)) for p in tmp.glob("run/**/manifest.json")}
+                   | {str(p.relative_to(tmp)) for p in tmp.glob(f"run/**/{CKPT}") if p.is_dir()})
+    units = [u for u in units if not any(u.startswith(o + "/") for o in units)]  # outermost
+    for u in units:
+        dst, aside = home / u, tmp / ".kept" / u
+        # The home copy's left-out files (demos.npz, checkpoints) are kept: the device did
+        # not send them, so their absence from the delta does not make them stale.
+        if dst.exists():
+            for f in [f for f in dst.rglob("*") if f.is_file() and _excluded(home, f.relative_to(home))]:
+                (aside / f.relative_to(dst)).parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(f), str(aside / f.relative_to(dst)))
+        shutil.rmtree(dst, ignore_errors=True)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(tmp / u), str(dst))
+        for f in [f for f in aside.rglob("*") if f.is_file()] if aside.exists() else []:
+            target = dst / f.relative_to(aside)
+            if not target.exists():
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(f), str(target))
+        merged.append(u)
+    shutil.rmtree(tmp / ".kept", ignore_errors=True)
+    for p in sorted(tmp.rglob("*")):
+        if p.is_file():
+            dst = home / p.relative_to(tmp)
             dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(tmp / u), str(dst))
-            for f in [f for f in aside.rglob("*") if f.is_file()] if aside.exists() else []:
-                target = dst / f.relative_to(aside)
-                if not target.exists():
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.move(str(f), str(target))
-            merged.append(u)
-        shutil.rmtree(tmp / ".kept", ignore_errors=True)
-        for p in sorted(tmp.rglob("*")):
-            if p.is_file():
-                dst = home / p.relative_to(tmp)
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(p, dst)
-                merged.append(str(p.relative_to(tmp)))
+            shutil.copy2(p, dst)
+            merged.append(str(p.relative_to(tmp)))
     if dev is not None:
         dev.mkdir(parents=True, exist_ok=True)
         write_list(dev / INVENTORY, inventory(home))
@@ -356,6 +409,9 @@ def main(argv: list[str] | None = None) -> None:
     m.add_argument("--home", type=Path, required=True)
     m.add_argument("--parts", type=Path, required=True)
     m.add_argument("--dev", type=Path, default=Path(".device"), help="where home.list is rewritten")
+    m.add_argument("--salvage", action="store_true",
+                   help="parts missing (the device left them out): merge the whole units the parts "
+                        "present hold, up to the first missing one")
     for name, what in (("stash", "home run dir -> git ref refs/frx/state/<home's name>"),
                        ("unstash", "that ref -> home run dir (merged)")):
         t = sub.add_parser(name, help=what)
@@ -387,7 +443,13 @@ def main(argv: list[str] | None = None) -> None:
         size = int(_git(a.repo, "cat-file", "-s", f"{commit}:state.tar.gz"))
         print(f"stashed {a.home} as {STASH_REF}{a.home.name} = {commit[:12]} ({size / 1e6:.1f} MB)")
     else:
-        merged = merge(a.home, a.parts, a.dev) if a.cmd == "merge" else unstash(a.home, a.repo, a.dev)
+        cut = None
+        if a.cmd == "merge" and a.salvage:
+            merged, cut = salvage(a.home, a.parts, a.dev)
+        else:
+            merged = merge(a.home, a.parts, a.dev) if a.cmd == "merge" else unstash(a.home, a.repo, a.dev)
+        if cut is not None:
+            print(f"salvaged: the parts present end inside {cut}; its unit was left as home had it")
         cache = [u for u in merged if u.startswith("jaxcache/")]
         shown = [u for u in merged if u not in cache and not u.startswith("run/.done")]
         print(f"merged into {a.home}: {len(shown)} units/files, {len(merged) - len(shown) - len(cache)} "
