@@ -359,13 +359,67 @@ def test_gpu_session_runs_only_run_dir_free_steps_until_every_seed_part_came(tmp
     assert left.stdout.strip() == "", left.stdout
     here = ds.inventory(dev)
     assert here.pop(ds.DELTA_FILE)[0] == 0  # nothing to send: an empty record of it
+    here.pop(ds.BASE_FILE)  # and what it counted home as having
     assert here == ds.inventory(home)
     blob = b"".join(p.read_bytes() for p in sorted((tmp_path / "out2").glob("state.tar.gz.part-*")))
     with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
-        assert tar.getnames() == ["run/.device_delta"]
+        assert tar.getnames() == ["run/.device_delta", "run/.device_base"]
 
 
 @pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
+def _tar_names(out: Path) -> list[str]:
+    blob = b"".join(p.read_bytes() for p in sorted(out.glob("state.tar.gz.part-*")))
+    with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
+        return [n for n in tar.getnames() if (tar.getmember(n).isfile())]
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash and tar")
+def test_a_warm_machines_later_call_sends_what_is_new_since_its_last_pack_with_nothing_carried(
+        tmp_path, capsys):
+    """Calls 2 and 3 of a warm machine carry nothing (session 44: they packed all of run/, 69 and
+    107 MB, and parts stayed behind). The driver counts home as having what its last pack sent,
+    so each call sends only what changed since; a home that did not merge the call before is
+    told so when it merges."""
+    repo, home = _driver_repo(tmp_path)
+    _run_dir(home)
+    dev = repo / ".device"
+    ds.seed(home, dev, first=10**9, each=10**9)
+
+    def call(n: int) -> tuple[subprocess.CompletedProcess, Path]:
+        out = tmp_path / f"out{n}"
+        env = dict(os.environ, OUT=str(out), DEADLINE="100")
+        return subprocess.run(["bash", "tools/gpu_session.sh"], cwd=repo, env=env, capture_output=True,
+                              text=True, timeout=120), out
+
+    r, out1 = call(1)
+    assert r.returncode == 0 and "home's inventory: the carried home.list" in r.stdout, r.stdout + r.stderr
+    x = dev / "run/residual/constant/phase_2"  # a stage finishes on the device
+    (x / "params/d").mkdir(parents=True)
+    (x / "params/d/ee55").write_bytes(os.urandom(5000))
+    (x / "manifest.json").write_bytes(b"{}")
+    r, out2 = call(2)
+    assert "home's inventory: what this machine's last pack sent" in r.stdout, r.stdout
+    names = _tar_names(out2)
+    assert "run/residual/constant/phase_2/params/d/ee55" in names
+    assert not any(n.startswith(("run/base", "run/demos")) for n in names), names
+    # and another (its size changes: the inventory compares sizes and whole-second mtimes)
+    (dev / "run/eval/partial.json").write_bytes(b'{"a": 345}')
+    r, out3 = call(3)
+    names = _tar_names(out3)
+    assert "run/eval/partial.json" in names and not any(n.startswith("run/residual") for n in names), names
+    # Home merges call 3 without call 2: told what it lacks. Call 2 first: nothing to say.
+    skipped, both = tmp_path / "home_skipped", tmp_path / "home_both"
+    shutil.copytree(home, skipped)
+    shutil.copytree(home, both)
+    capsys.readouterr()
+    ds.merge(skipped, out3)
+    assert "run/residual/constant/phase_2" in capsys.readouterr().err
+    ds.merge(both, out2)
+    ds.merge(both, out3)
+    assert "warning" not in capsys.readouterr().err
+    assert ds.delta(dev, ds.inventory(both)) == []  # home now has all the device has
+
+
 def test_gpu_session_gives_each_boundary_its_own_algorithm1_overrides(tmp_path, monkeypatch):
     """ALG_ARGS reaches every Algorithm 1 step and evaluate, ALG_ARGS_1 only boundary 1's
     (predictor1 = its three stages, fores1); each step's .done mark carries the hash of what it

@@ -68,6 +68,7 @@ CKPT = "ckpt"  # a training stage's resumable checkpoint folder
 BUDGET = 56_000_000
 INVENTORY = "home.list"
 DELTA_FILE = "run/.device_delta"
+BASE_FILE = "run/.device_base"  # the inventory a pack counted home as having (gpu_session.sh)
 
 
 def _excluded(root: Path, rel: Path) -> bool:
@@ -146,7 +147,7 @@ def _changed_units(root: Path, here: dict[str, tuple[int, int]],
                    home: dict[str, tuple[int, int]]) -> list[str]:
     units: dict[str, list[str]] = {}
     for rel in here:
-        if rel != DELTA_FILE:  # pack's own record of what it sends, always added by pack
+        if rel not in (DELTA_FILE, BASE_FILE):  # pack's own records, always added by pack
             units.setdefault(unit_of(rel, root), []).append(rel)
     out = []
     for unit, files in sorted(units.items()):
@@ -317,8 +318,28 @@ def merge_blob(home: Path, blob: bytes, dev: Path | None = None) -> list[str]:
         return _merge_tree(home, tmp, dev)
 
 
+def lacking(home: Path, tmp: Path) -> list[str]:
+    """The files an extracted state's pack counted home as having (its .device_base) that home
+    lacks or has otherwise, outside the units the state itself brings: a call whose pack came
+    from what an earlier call sent, where home has not merged that one."""
+    base = tmp / BASE_FILE
+    if not base.is_file():
+        return []
+    have, brought = inventory(home), {str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()}
+    units = {unit_of(r, tmp) for r in brought}
+    return sorted(r for r, v in read_list(base).items() if have.get(r) != v and r not in brought
+                  and unit_of(r, tmp) not in units and r not in (DELTA_FILE, BASE_FILE))
+
+
 def _merge_tree(home: Path, tmp: Path, dev: Path | None) -> list[str]:
     """An extracted state (tmp/run/...) into home: units replaced whole, lone files copied."""
+    missing = lacking(home, tmp)
+    if missing:
+        dirs = sorted({str(Path(r).parent) for r in missing})
+        print(f"device_state: warning: this state was packed counting home as having {len(missing)} "
+              f"files it lacks (in {', '.join(dirs[:6])}{', ...' if len(dirs) > 6 else ''}): an earlier "
+              "call's parts were not merged. Merge that call's first (then this one again), or those "
+              "stages run again.", file=sys.stderr)
     merged = []
     units = sorted({str(p.parent.relative_to(tmp)) for p in tmp.glob("run/**/manifest.json")}
                    | {str(p.relative_to(tmp)) for p in tmp.glob(f"run/**/{CKPT}") if p.is_dir()})
@@ -405,6 +426,10 @@ def main(argv: list[str] | None = None) -> None:
                    help="bytes the state may reach with unfinished stages' checkpoints in it")
     d.add_argument("--left-out", type=Path,
                    help="also write here the checkpoint folders pack must exclude, one per line")
+    v = sub.add_parser("inventory", help="(device) what home has once it merged this pack")
+    v.add_argument("--root", type=Path, required=True, help="folder holding run/")
+    v.add_argument("--out", type=Path, required=True)
+    v.add_argument("--left-out", type=Path, help="checkpoint folders the pack left out, one per line")
     m = sub.add_parser("merge", help="a call's returned state parts -> home run dir")
     m.add_argument("--home", type=Path, required=True)
     m.add_argument("--parts", type=Path, required=True)
@@ -438,6 +463,10 @@ def main(argv: list[str] | None = None) -> None:
             a.left_out.write_text("".join(f"{c}\n" for c in left_out(a.root, units)))
         for unit in units:
             print(unit)
+    elif a.cmd == "inventory":
+        out = [c for c in a.left_out.read_text().split() if c] if a.left_out and a.left_out.is_file() else []
+        write_list(a.out, {r: v for r, v in inventory(a.root).items()
+                           if not any(r.startswith(c + "/") for c in out)})
     elif a.cmd == "stash":
         commit = stash(a.home, a.repo)
         size = int(_git(a.repo, "cat-file", "-s", f"{commit}:state.tar.gz"))

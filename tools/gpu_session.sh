@@ -86,6 +86,21 @@ for s in "$@"; do
     fi ;;
   esac
 done
+# Home's inventory, as of this call's start, for every pack of the call (each sends what home
+# lacks; only the last comes back): the home.list this call carried (it differs from the one an
+# earlier call on this machine saw), else the inventory of this machine's last pack where all of
+# it could come back (home has that once it merged it; `device_state.py merge` says where it
+# has not), else a home.list seen before, else none (all of run/). Session 44: calls 2 and 3 of
+# a warm machine carried nothing and packed all of run/ (69 and 107 MB), so parts stayed behind.
+rm -f "$DEV/base.list"
+if [ -f "$DEV/home.list" ] && ! cmp -s "$DEV/home.list" "$DEV/home.list.seen"; then
+  cp "$DEV/home.list" "$DEV/home.list.seen"; cp "$DEV/home.list" "$DEV/base.list"
+  echo "== home's inventory: the carried home.list"
+elif [ -f "$DEV/sent.list" ]; then
+  cp "$DEV/sent.list" "$DEV/base.list"; echo "== home's inventory: what this machine's last pack sent"
+elif [ -f "$DEV/home.list" ]; then
+  cp "$DEV/home.list" "$DEV/base.list"; echo "== home's inventory: the home.list an earlier call carried"
+fi
 export PYTHONPATH=$DEV/site:$PWD PYTHONUNBUFFERED=1
 export FRX_JAX_CACHE=$DEV/jaxcache JAX_COMPILATION_CACHE_DIR=$DEV/jaxcache
 # The encoders' convolution form a bench-train step chose for this run dir (unless set already).
@@ -135,20 +150,22 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   # re-made from them on another machine would differ (XLA:GPU is not bit-identical run to run,
   # NOTES session 32) and make every later stage stale.
   local ex=(--exclude=demos.npz --exclude=params_raw --exclude=variants)
-  # With home's inventory (.device/home.list, carried) only the artifact units home lacks go
-  # back (a paper-scale run dir is more than a call brings back); without it, all of run/
-  # without its checkpoints.
+  # With home's inventory (base.list: see above) only the artifact units home lacks go back (a
+  # paper-scale run dir is more than a call brings back); without it, all of run/ without its
+  # checkpoints.
   local members=(run)
   (cd "$DEV" && find run -type d -name ckpt) > "$DEV/res/left_out.txt"
-  if [ -f "$DEV/home.list" ]; then
-    python3 tools/device_state.py delta --root "$DEV" --home-list "$DEV/home.list" \
+  if [ -f "$DEV/base.list" ]; then
+    python3 tools/device_state.py delta --root "$DEV" --home-list "$DEV/base.list" \
       --left-out "$DEV/res/left_out.txt" > "$DEV/res/delta.txt" \
       || { echo "== delta failed: packing all of run/ without checkpoints"; echo run > "$DEV/res/delta.txt"
            (cd "$DEV" && find run -type d -name ckpt) > "$DEV/res/left_out.txt"; }
-    # run/.device_delta (what this pack sends) always ships: the state is never empty.
+    # run/.device_delta (what this pack sends) always ships: the state is never empty; and
+    # run/.device_base, the inventory it counted home as having (merge checks home against it).
     cp "$DEV/res/delta.txt" "$RUN/.device_delta"
+    cp "$DEV/base.list" "$RUN/.device_base"
     mapfile -t members < "$DEV/res/delta.txt"
-    members+=(run/.device_delta)
+    members+=(run/.device_delta run/.device_base)
   fi
   while read -r c; do [ -n "$c" ] && ex+=(--exclude="$c"); done < "$DEV/res/left_out.txt"
   # demos.npz stays behind, its fingerprint comes home beside it (frx.manifest.stand_in): the
@@ -163,7 +180,7 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   # machine then skips those compiles. The state itself always ships: at paper scale it is
   # ~49 MB (four base policies), which leaves the cache no room.
   local state_b; state_b=$(cd "$DEV" && tar -czf - "${ex[@]}" "${members[@]}" | wc -c)
-  [ "$state_b" -gt 60000000 ] && echo "== state $state_b bytes: more than a call brings back (~64 MiB); carry .device/home.list to send only what home lacks"
+  [ "$state_b" -gt 60000000 ] && echo "== state $state_b bytes: more than a call brings back (~64 MiB): parts stay behind (merge --salvage takes the whole units the others hold)"
   (cd "$DEV" && ls -t jaxcache 2>/dev/null | grep -- '-cache$' | while read -r f; do
      printf '%s\t%s\n' "$(stat -c %s "jaxcache/$f")" "$f"; done) > "$DEV/res/jaxcache_entries.tsv"
   awk -F'\t' -v left=$(( ${CACHE_BUDGET:-50000000} - state_b )) '{ if ($1 <= left) { left -= $1; print "jaxcache/" $2 } }' \
@@ -173,7 +190,15 @@ pack() { (cd "$DEV" && du -ab run | sort -n | tail -40 > res/sizes.txt)
   wc -l < "$DEV/res/jaxcache_shipped.txt" >> "$DEV/res/jaxcache.txt"
   (cd "$DEV" && tar -czf - "${ex[@]}" "${members[@]}" -T res/jaxcache_shipped.txt \
     | split -b 15000000 -a 1 - "$OUT/state.tar.gz.part-")
-  (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"; }
+  (cd "$OUT" && for f in state.tar.gz.part-*; do printf '%s %s\n' "$f" "$(stat -c %s "$f")"; done) > "$OUT/state.parts"
+  # What home has once it merges this pack, for the next call's packs (above): only where every
+  # file of it can come back (8 files, 64 MiB), else none (the next call sends from its base).
+  if [ "$(ls "$OUT" | wc -l)" -le 8 ] && [ "$(du -sb "$OUT" | cut -f1)" -le $(( 64 << 20 )) ]; then
+    python3 tools/device_state.py inventory --root "$DEV" --left-out "$DEV/res/left_out.txt" --out "$DEV/sent.list" \
+      || rm -f "$DEV/sent.list"
+  else
+    rm -f "$DEV/sent.list"
+  fi; }
 step() {
   local name=$1; shift
   if [ -n "${SEED_INCOMPLETE:-}" ]; then case $name in bench*|xla-ab-*|cc-*|profile|phase-parity|determinism*|time-base|ablate-scratch|expert-ls*|solver-time) ;;
