@@ -27,6 +27,11 @@ Three ideas, each because of one limit:
   files by content hash, so merging a re-saved checkpoint file by file would leave the old
   hashes beside the new ones and change the folder's fingerprint. Files outside any unit (the
   .done marks, a stage still without its manifest) go file by file.
+- **A warm machine remembers what it sent.** A call that carries no new home.list (the same
+  as an earlier call on that machine saw, or none) counts home as having what the machine's last
+  pack sent, where all of that pack could come back (`inventory`: .device/sent.list), so it
+  still sends only what is new. Each state carries the inventory its pack assumed
+  (run/.device_base); `merge` warns where home lacks part of it (a call's parts not merged).
 - **A cut run resumes anywhere.** A finished stage's checkpoint stays behind (later stages read
   its params), but an unfinished one's, a PPO run stopped at a call's deadline, is what the next
   machine resumes from: it ships as a unit of its own (`delta --budget`: newest first, while the
