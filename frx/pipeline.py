@@ -698,10 +698,18 @@ SHARED_GPU_ENV = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
 
 
 def side_env() -> dict[str, str]:
-    """A side-lane process's environment."""
+    """A side-lane process's environment. `FRX_SIDE_GPU_PERCENT` (under NVIDIA's MPS only): the
+    share of the GPU's SMs a side process may use (CUDA_MPS_ACTIVE_THREAD_PERCENTAGE), so the
+    main lane, Algorithm 1's critical path, keeps the rest (session 44, H200: the main lane's PPO
+    iteration 2.65 -> 5.5 s with a terminal collection and compiles beside, 2.4 -> 3.7 s with the
+    phases-1-2 training beside). Unset: no cap."""
     import os
 
-    return {**os.environ, **SHARED_GPU_ENV}
+    env = {**os.environ, **SHARED_GPU_ENV}
+    share = os.environ.get("FRX_SIDE_GPU_PERCENT", "")
+    if share:
+        env["CUDA_MPS_ACTIVE_THREAD_PERCENTAGE"] = share
+    return env
 
 
 # The side lane fills the GPU's idle gaps; it must not take the host's cores from the main lane,

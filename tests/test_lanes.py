@@ -404,3 +404,15 @@ def test_the_main_lane_builds_its_next_training_beside_the_stage_before(tmp_path
                                                                      "train-residual", "report")}
     assert built_to <= main["start", "train-residual"]  # the training waited for its build
     assert built_from < main["end", "train-base"]  # which ran beside an earlier stage
+
+
+def test_side_processes_share_the_gpu_and_take_an_sm_cap_where_one_is_asked_for(monkeypatch):
+    """Side-lane processes never preallocate the GPU's memory (the main lane shares the card);
+    FRX_SIDE_GPU_PERCENT caps their SMs under MPS (CUDA_MPS_ACTIVE_THREAD_PERCENTAGE); unset, no
+    cap."""
+    monkeypatch.delenv("FRX_SIDE_GPU_PERCENT", raising=False)
+    monkeypatch.delenv("CUDA_MPS_ACTIVE_THREAD_PERCENTAGE", raising=False)
+    env = pipeline.side_env()
+    assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false" and "CUDA_MPS_ACTIVE_THREAD_PERCENTAGE" not in env
+    monkeypatch.setenv("FRX_SIDE_GPU_PERCENT", "40")
+    assert pipeline.side_env()["CUDA_MPS_ACTIVE_THREAD_PERCENTAGE"] == "40"
