@@ -129,11 +129,17 @@ def _pack_units(device: Path, units: list[str], out: Path) -> None:
     (out / "state.parts").write_text("".join(f"{n} {len(d)}\n" for n, d in parts))
 
 
-def test_merge_replaces_units_whole_keeps_home_files_and_refuses_missing_parts(tmp_path):
-    home, dev = tmp_path / "home", tmp_path / "dev"
+def _seeded_device(tmp_path: Path) -> tuple[Path, Path, Path]:
+    """(home, dev, device): a home run dir, its seed and home.list in dev, and a device folder
+    holding the run dir that seed unpacks to."""
+    home, dev, device = tmp_path / "home", tmp_path / "dev", tmp_path / "device"
     _run_dir(home)
-    device = tmp_path / "device"
     _unpack(ds.seed(home, dev, first=10**9, each=10**9), device)
+    return home, dev, device
+
+
+def test_merge_replaces_units_whole_keeps_home_files_and_refuses_missing_parts(tmp_path):
+    home, dev, device = _seeded_device(tmp_path)
     run = device / "run"
     (run / "base/phase_1/params/d/aa11").unlink()
     (run / "base/phase_1/params/d/dd44").write_bytes(b"weights")
@@ -172,10 +178,7 @@ def test_salvage_merges_the_whole_units_the_parts_present_hold_and_never_half_a_
     parts out. Whatever prefix of the parts came, each unit at home is after it either home's
     own or the device's, never a mix; more parts merge more units; all of them merge as
     `merge` does."""
-    home, dev = tmp_path / "home", tmp_path / "dev"
-    _run_dir(home)
-    device = tmp_path / "device"
-    _unpack(ds.seed(home, dev, first=10**9, each=10**9), device)
+    home, dev, device = _seeded_device(tmp_path)
     run = device / "run"
     (run / "base/phase_1/params/d/aa11").unlink()
     (run / "base/phase_1/params/d/ee55").write_bytes(os.urandom(40_000))
