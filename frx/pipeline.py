@@ -655,10 +655,15 @@ def run_plan(name: str, plan: list[list[str]], config: str, overrides: list[str]
     side = side_steps(plan) if needs is not None else set()
     tag = lambda i: f"{name} [{i + 1}/{len(plan)}]"  # noqa: E731
     if plan_only:
+        from frx.lanes import Lanes
+
         host = host_steps(plan, side)
+        # The host lane runs its compiles in the order their stages can start, not the plan's.
+        order = Lanes(plan, needs, side, lambda i: 0, lambda i: 0, host=host)._host_order if host else []
         for i in range(len(plan)):
             after = ", ".join(str(j + 1) for j in sorted(needs[i])) if needs is not None else ""
-            lane = "the host lane" if i in host else "beside the main lane"
+            lane = (f"the host lane, {order.index(i) + 1} of {len(order)}" if i in host
+                    else "beside the main lane")
             where = "" if i not in side else (f" ({lane}, after {after})" if after
                                                else f" ({lane}, from the start)")
             print(f"{tag(i)}{where} frx {' '.join(cmd_of(i))}", flush=True)

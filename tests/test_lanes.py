@@ -416,3 +416,16 @@ def test_side_processes_share_the_gpu_and_take_an_sm_cap_where_one_is_asked_for(
     assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false" and "CUDA_MPS_ACTIVE_THREAD_PERCENTAGE" not in env
     monkeypatch.setenv("FRX_SIDE_GPU_PERCENT", "40")
     assert pipeline.side_env()["CUDA_MPS_ACTIVE_THREAD_PERCENTAGE"] == "40"
+
+
+def test_the_plan_says_where_each_compile_runs_in_the_host_lane(tmp_path, capsys):
+    """`frx reproduce --plan --overlap`: each compile-only step's place in the host lane's own
+    order (the evaluations' last, though the plan lists it third)."""
+    from frx.cli import run_cli
+
+    assert run_cli(["reproduce", "--plan", "--overlap", "scale=smoke", f"run_dir={tmp_path / 'run'}"]) == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if "--compile-only" in x]
+    assert len(lines) == 9
+    ev = next(x for x in lines if "frx evaluate --compile-only" in x)
+    assert "(the host lane, 9 of 9, from the start)" in ev
+    assert "(the host lane, 1 of 9, " in next(x for x in lines if "--phase 3 reward=constant" in x)

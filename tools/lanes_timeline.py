@@ -6,6 +6,7 @@ are those measured beside other work where the note says so.
     PYTHONPATH=. python tools/lanes_timeline.py            # the lanes as built
     PYTHONPATH=. python tools/lanes_timeline.py --one-side # every side step in one lane (before session 42)
     PYTHONPATH=. python tools/lanes_timeline.py --no-prebuild  # before session 43's frx.prebuild
+    PYTHONPATH=. python tools/lanes_timeline.py --s44          # session 44's measured H200 times
 
 A dropped compile-only step adds its compile to the stage that needed it; an evaluation adds the
 rows of earlier evaluations that were dropped (it measures every row not yet kept).
@@ -45,6 +46,27 @@ DURATIONS = {
     "label-rollouts --phase 1": 104,  # s42 H200
     "fit-predictor --phase 1": 39,  # s42 H200
     "train-residual --phase 1 reward=foresight": 300,  # s42 H200: 2.75 + 0.44 s an iteration beside
+    "report": 2,
+}
+# Session 44's H200 run (c4cbfe1, MPS on, runs/paper4), each stage as long as it took there,
+# beside whatever ran beside it then (the contention is in these numbers, and the prebuild's
+# savings: use with prebuild=False); a stage cut by a call's end is extrapolated from its rate.
+S44 = {
+    "collect-demos": 118, "train-base": 168,
+    "train-residual --phase 3 reward=constant --compile-only": 169,
+    "train-residual --phase 1,2 reward=constant --compile-only": 196,
+    "label-rollouts --phase 2 --compile-only": 67, "fit-predictor --phase 2 --compile-only": 27,
+    "train-residual --phase 2 reward=foresight --compile-only": 43,
+    "label-rollouts --phase 1 --compile-only": 35, "fit-predictor --phase 1 --compile-only": 6,
+    "train-residual --phase 1 reward=foresight --compile-only": 85,
+    "evaluate --compile-only": 75,  # not measured
+    "train-residual --phase 3 reward=constant": 321,  # 59 its in 227 s, then ~3.6 s an iteration
+    "train-residual --phase 1,2 reward=constant": 600,  # first iteration 48 s, then 6.2-6.6 s
+    "collect-terminals --phase 2": 195, "collect-terminals --phase 1": 57,
+    "label-rollouts --phase 2": 82, "fit-predictor --phase 2": 4,
+    "train-residual --phase 2 reward=foresight": 326,  # 74 its in 285 s, then 3.7 s an iteration
+    "label-rollouts --phase 1": 122, "fit-predictor --phase 1": 4,
+    "train-residual --phase 1 reward=foresight": 200,  # 1.8-2.2 s an iteration (5 measured)
     "report": 2,
 }
 # The k-th evaluation's own rows: the bases' and constant residuals', phase 2's foresight rows
@@ -118,8 +140,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--one-side", action="store_true", help="every side step in one lane")
     ap.add_argument("--no-prebuild", action="store_true", help="without frx.prebuild")
+    ap.add_argument("--s44", action="store_true",
+                    help="session 44's measured stage times (contention and prebuild in them)")
     args = ap.parse_args()
-    end, log = timeline(one_side=args.one_side, prebuild=not args.no_prebuild)
+    end, log = timeline(one_side=args.one_side, prebuild=not (args.no_prebuild or args.s44),
+                        durations=S44 if args.s44 else None)
     for stage, lane, s, e in log:
         print(f"{lane:5s} {s:7.0f} {e:7.0f}  {stage}")
     print(f"end {end:.0f} s = {end / 60:.1f} min")
