@@ -260,16 +260,22 @@ def merge(home: Path, parts_dir: Path, dev: Path | None = None) -> list[str]:
     """Extract a call's returned state into home: units replaced whole, lone files copied.
     Returns the units merged; with `dev`, rewrites its home.list (carry it on the next call to
     a warm machine, so it sends only what is new again). Refuses an incomplete set of parts."""
-    listing = parts_dir / "state.parts"
-    if not listing.is_file():
-        raise SystemExit(f"device_state: error: no state.parts in {parts_dir}: nothing to merge")
-    names = [line.split() for line in listing.read_text().splitlines() if line.strip()]
-    missing = [n for n, size in names if not (parts_dir / n).is_file()
-               or (parts_dir / n).stat().st_size != int(size)]
+    names = _listed_parts(parts_dir)
+    missing = [n for n, whole in names if not whole]
     if missing:
         raise SystemExit(f"device_state: error: parts {missing} missing or short in {parts_dir} "
                          "(the device left them out): home is unchanged")
     return merge_blob(home, b"".join((parts_dir / n).read_bytes() for n, _ in names), dev)
+
+
+def _listed_parts(parts_dir: Path) -> list[tuple[str, bool]]:
+    """(name, present at its listed size) of every part state.parts lists, in order."""
+    listing = parts_dir / "state.parts"
+    if not listing.is_file():
+        raise SystemExit(f"device_state: error: no state.parts in {parts_dir}: nothing to merge")
+    names = [line.split() for line in listing.read_text().splitlines() if line.strip()]
+    return [(n, (parts_dir / n).is_file() and (parts_dir / n).stat().st_size == int(size))
+            for n, size in names]
 
 
 def salvage(home: Path, parts_dir: Path, dev: Path | None = None) -> tuple[list[str], str | None]:
@@ -278,10 +284,10 @@ def salvage(home: Path, parts_dir: Path, dev: Path | None = None) -> tuple[list[
     ends before the cut is whole. Tar writes a folder's files together, so the only unit the cut
     can leave part-made is the one it falls in: that unit is dropped (home keeps its own copy)
     along with the member cut. Returns (what was merged, the member at the cut or None)."""
-    names = [line.split() for line in (parts_dir / "state.parts").read_text().splitlines() if line.strip()]
+    names = _listed_parts(parts_dir)
     present = []
-    for n, size in names:
-        if not (parts_dir / n).is_file() or (parts_dir / n).stat().st_size != int(size):
+    for n, whole in names:
+        if not whole:
             break
         present.append(n)
     if len(present) == len(names):

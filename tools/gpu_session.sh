@@ -304,21 +304,20 @@ g=max(x['groups'] for x in r); print(min((x for x in r if x['groups'] == g), key
     # its timed runs (timed_from / timed_to) to check that they overlapped. Run with MPS=1 for the picture under NVIDIA's MPS.
     # CC_SIDE_PERCENT (with MPS): both at once again, the G = 2 process capped at that share of
     # the SMs (what FRX_SIDE_GPU_PERCENT does to reproduce's side lane).
-    concurrency) cc() { python3 -m frx.cli bench scale=$SCALE "bench.batch_sizes=[]" bench.render_only=true bench.bounds_batch=0 \
+    # pair STEP TAG [ENV=VALUE]: G = 1 and G = 2 at once, timed from one moment; ENV for the second.
+    concurrency) pair() { step "$1" env XLA_PYTHON_CLIENT_PREALLOCATE=false SCALE=$SCALE DEV=$DEV \
+               CC_AT=$(( $(date +%s) + ${CC_LEAD:-60} )) bash -c \
+               "$(declare -f cc); cc 1 $2_g1 bench.policy_start_at=\$CC_AT > \$DEV/res/cc_$2_g1.log 2>&1 &
+                ${3:-} cc 2 $2_g2 bench.policy_start_at=\$CC_AT; wait
+                cat \$DEV/res/cc_$2_g1.log"; }
+          cc() { python3 -m frx.cli bench scale=$SCALE "bench.batch_sizes=[]" bench.render_only=true bench.bounds_batch=0 \
                bench.policy_batch="${CC_BATCH:-512}" bench.policy_groups="$1" contacts=phase bench.steps="${CC_STEPS:-100}" \
                bench.policy_seconds="${CC_SECONDS:-45}" ${3:-} \
                --json "$DEV/res/cc_$2.json"; }
           step cc-alone-g1 env XLA_PYTHON_CLIENT_PREALLOCATE=false SCALE=$SCALE DEV=$DEV bash -c "$(declare -f cc); cc 1 alone_g1" \
             && step cc-alone-g2 env XLA_PYTHON_CLIENT_PREALLOCATE=false SCALE=$SCALE DEV=$DEV bash -c "$(declare -f cc); cc 2 alone_g2" \
-            && step cc-both env XLA_PYTHON_CLIENT_PREALLOCATE=false SCALE=$SCALE DEV=$DEV \
-               CC_AT=$(( $(date +%s) + ${CC_LEAD:-60} )) bash -c \
-               "$(declare -f cc); cc 1 both_g1 bench.policy_start_at=\$CC_AT > \$DEV/res/cc_both_g1.log 2>&1 &
-                cc 2 both_g2 bench.policy_start_at=\$CC_AT; wait; cat \$DEV/res/cc_both_g1.log" \
-            && { [ -z "${CC_SIDE_PERCENT:-}" ] || step cc-both-share env XLA_PYTHON_CLIENT_PREALLOCATE=false SCALE=$SCALE DEV=$DEV \
-               CC_AT=$(( $(date +%s) + ${CC_LEAD:-60} )) SHARE=$CC_SIDE_PERCENT bash -c \
-               "$(declare -f cc); cc 1 share_g1 bench.policy_start_at=\$CC_AT > \$DEV/res/cc_share_g1.log 2>&1 &
-                CUDA_MPS_ACTIVE_THREAD_PERCENTAGE=\$SHARE cc 2 share_g2 bench.policy_start_at=\$CC_AT; wait
-                cat \$DEV/res/cc_share_g1.log"; }
+            && pair cc-both both \
+            && { [ -z "${CC_SIDE_PERCENT:-}" ] || pair cc-both-share share "CUDA_MPS_ACTIVE_THREAD_PERCENTAGE=$CC_SIDE_PERCENT"; }
           python3 -c "import json, glob; [print(f, {k: json.load(open(f)).get('policy_loop', {}).get(k) for k in ('groups', 'steps_per_s', 'timed_from', 'timed_to')}) for f in sorted(glob.glob('$DEV/res/cc_*.json'))]" ;;
     # xla-ab: train-residual's iteration (AB_ROLLOUTS, default c1: phase 1's constant residual,
     # 512 envs on its phase model, rollout and learning timed; bench.rollouts) and, with AB_BATCH

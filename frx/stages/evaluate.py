@@ -463,6 +463,18 @@ def eval_bank_prefix(run_dir: Path) -> str:
     return bank_prefix(run_dir, "eval", PHASES[1:])
 
 
+def programs(cfg, task: WrenchTask, policy, net: ActorCritic) -> tuple:
+    """(rollout, stream or None, pool): the programs an evaluation runs for `cfg` (the batch
+    rollout of E x S envs; with eval.stream every method's rollouts as one stream through E x S
+    slots, in one program whatever rows a method needs: a pool of all three first phases'
+    episodes). The stage and its --compile-only build them here alike."""
+    n = int(cfg.eval.episodes) * int(cfg.eval.seeds)
+    alpha, share = float(cfg.residual.alpha), float(cfg.compact_share)
+    stream = make_stream(task, policy, net, alpha, n, share) if bool(cfg.eval.stream) else None
+    pool = len(rollout_plan(list(GRANULARITIES))) * n
+    return make_rollout(task, policy, net, alpha, n, share), stream, pool
+
+
 def precompile(jobs: list) -> None:
     """`frx evaluate --compile-only` (frx.pipeline): the programs `stage(job)` runs, built on
     stand-ins of their inputs: the rollout (every method's stream of E x S slots with
@@ -484,7 +496,6 @@ def precompile(jobs: list) -> None:
     flow = build.flow_config(cfg)
     policy, net = make_policy(flow), build.residual_net(cfg)
     episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
-    n, alpha, share = episodes * seeds, float(cfg.residual.alpha), float(cfg.compact_share)
     base = zeros_like_tree(variables_like(task, flow))
     method = chained([base] * 4, (zero_residual(task, net),) * 3, task, net)
     # The held-out banks' size where collect-demos makes them (their padded rows shape the
@@ -494,12 +505,11 @@ def precompile(jobs: list) -> None:
     plan = sorted(rollout_plan(list(GRANULARITIES)).items())
     starts = [_starts(task, banks, first, last, episodes, seeds) for first, last in plan]
     key = jax.random.PRNGKey(0)
-    if bool(cfg.eval.stream):
-        compile_ahead(make_stream(task, policy, net, alpha, n, share), method,
-                      _pooled(starts, len(plan) * n), key)
+    rollout, stream, pool = programs(cfg, task, policy, net)
+    if stream is not None:
+        compile_ahead(stream, method, _pooled(starts, pool), key)
     else:
-        compile_ahead(make_rollout(task, policy, net, alpha, n, share), method,
-                      parallel.shard_envs(starts[0], n), key)
+        compile_ahead(rollout, method, parallel.shard_envs(starts[0], episodes * seeds), key)
     net_p = build.predictor(cfg)
     pp = zeros_like_tree(params_like(net_p, int(cfg.camera.height), int(cfg.camera.width)))
     arrays = state_io.to_arrays(starts[0])  # as a terminal file is loaded back: numpy arrays
@@ -523,13 +533,7 @@ def stage(job) -> dict:
     banks = banks_from(run_dir)
     episodes, seeds = int(cfg.eval.episodes), int(cfg.eval.seeds)
     net = build.residual_net(cfg)
-    rollout = make_rollout(task, policy, net, float(cfg.residual.alpha), episodes * seeds,
-                           float(cfg.compact_share))
-    # eval.stream: every method's rollouts as one stream through E x S slots, in one program
-    # whatever rows a method needs (a pool of all three first phases' episodes).
-    stream = make_stream(task, policy, net, float(cfg.residual.alpha), episodes * seeds,
-                         float(cfg.compact_share)) if bool(cfg.eval.stream) else None
-    pool = len(rollout_plan(list(GRANULARITIES))) * episodes * seeds
+    rollout, stream, pool = programs(cfg, task, policy, net)
     g = cfg.eval.granularities
     g = list(GRANULARITIES) if g == "all" else ([g] if isinstance(g, str) else list(g))
     all_g = [x for x in GRANULARITIES if x in g]
